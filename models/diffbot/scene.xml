@@ -1,0 +1,35 @@
+<!--
+  The paper's test surface: a flat floor marked with a 0.25 m grid, and the robot on it.
+-->
+<mujoco model="diffbot scene">
+  <include file="diffbot.xml"/>
+
+  <!-- 1 ms: the firmware period (5 ms) divides by it, and the tire's 2 ms contact
+       time constant is two steps, the least MuJoCo keeps stable. implicitfast: the
+       gearbox damping and the reflected rotor inertia make the wheel stiff; implicit
+       damping keeps it stable. elliptic cones: friction that is isotropic, so a wheel
+       grips the same in every direction (pyramidal cones bias the drift of a turning
+       robot). -->
+  <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
+
+  <statistic center="0 0 0.1" extent="1.5"/>
+
+  <visual>
+    <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
+    <global azimuth="120" elevation="-25"/>
+  </visual>
+
+  <asset>
+    <!-- One texture tile per 0.25 m grid cell: the floor's texrepeat is 4 per metre. -->
+    <texture type="2d" name="grid" builtin="checker" mark="edge" rgb1="0.85 0.85 0.8"
+             rgb2="0.85 0.85 0.8" markrgb="0.3 0.3 0.3" width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="4 4" texuniform="true"/>
+  </asset>
+
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <!-- Friction on the floor is left to the geoms that touch it: the tire and caster
+         classes carry priority 1, so their values rule each contact. -->
+    <geom name="floor" type="plane" size="5 5 0.05" material="grid"/>
+  </worldbody>
+</mujoco>
