@@ -1,0 +1,290 @@
+"""Reference trajectories: the virtual robot B of the paper (its Figure 1).
+
+    ref = Hypotrochoid()
+    s = ref.sample(12.5)            # one time: floats
+    s = ref.sample(np.arange(0, 150, 0.01))   # many times: arrays
+    s.x, s.y, s.theta, s.v, s.omega  # m, m, rad (unwrapped), m/s, rad/s
+
+Inputs: time t (s), a float or an array. Outputs: a `RefSample` of the pose (x2, y2,
+theta2) and the speeds (v2, Omega2) the paper feeds forward in eq. 13. Parameters: each
+class's constructor, in SI units. No state: a trajectory is a pure function of time.
+
+Derivatives are analytic: v2 = |p'|, theta2 = atan2(y', x'), Omega2 = (x' y'' - y' x'') /
+|p'|^2. Omega2 never comes from differencing theta2, which is what made the paper's
+Omega1 jump when theta2 wrapped from +pi to -pi. theta2 is returned unwrapped
+(continuous): the wrapped angle plus the whole turns counted on a fine grid, so its value
+is still the analytic one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ._ops import ops
+
+
+class RefSample(NamedTuple):
+    """The virtual robot's state at time t. Fields are floats or arrays like t."""
+
+    x: float | np.ndarray
+    y: float | np.ndarray
+    theta: float | np.ndarray
+    v: float | np.ndarray
+    omega: float | np.ndarray
+
+
+class Trajectory:
+    """Base class: subclasses give position and its first two time derivatives."""
+
+    #: a time after which the curve repeats (s), or None. Lets path metrics use one lap.
+    period_s: float | None = None
+
+    def derivatives(self, t):
+        """Return (x, y, dx, dy, ddx, ddy) at t: m, m/s, m/s^2."""
+        raise NotImplementedError
+
+    def sample(self, t, *, unwrap: bool = True) -> RefSample:
+        """The reference at t. With unwrap=False theta is wrapped to (-pi, pi]: enough
+        for the tracking law (it only takes sin and cos of X3) and cheaper per step."""
+        x, y, dx, dy, ddx, ddy = self.derivatives(t)
+        o = ops(dx, dy)
+        v2sq = dx * dx + dy * dy
+        v = o.sqrt(v2sq)
+        omega = (dx * ddy - dy * ddx) / o.maximum(v2sq, 1e-18)
+        theta = o.atan2(dy, dx)
+        if unwrap:
+            theta = self._unwrap(t, theta)
+        return RefSample(x, y, theta, v, omega)
+
+    def position(self, t):
+        x, y, *_ = self.derivatives(t)
+        return x, y
+
+    # theta2 continuity: whole turns counted on a grid fine enough that the heading moves
+    # well under pi between grid points; the grid grows on demand (a cache, not state
+    # that changes any answer).
+    _grid_t: np.ndarray | None = None
+    _grid_theta: np.ndarray | None = None
+
+    def _unwrap(self, t, wrapped):
+        t_max = float(np.max(t))
+        t_min = float(np.min(t))
+        if t_min < 0.0:
+            raise ValueError(f"trajectory time must be >= 0 s, got {t_min} s")
+        if self._grid_t is None or t_max > self._grid_t[-1]:
+            self._build_grid(max(2.0 * t_max, 200.0))
+        ref = np.interp(t, self._grid_t, self._grid_theta)
+        turns = np.round((ref - wrapped) / (2.0 * math.pi))
+        out = wrapped + 2.0 * math.pi * turns
+        return float(out) if np.ndim(out) == 0 else out
+
+    def _build_grid(self, horizon_s: float) -> None:
+        dt = 0.01
+        while True:
+            g = np.arange(0.0, horizon_s + dt, dt)
+            _, _, dx, dy, _, _ = self.derivatives(g)
+            th = np.unwrap(np.arctan2(dy, dx))
+            if np.max(np.abs(np.diff(th)), initial=0.0) < 0.5 or dt < 1e-5:
+                break
+            dt /= 4.0
+        # object.__setattr__: the frozen dataclasses below keep this cache all the same.
+        object.__setattr__(self, "_grid_t", g)
+        object.__setattr__(self, "_grid_theta", th)
+
+
+@dataclass(frozen=True, eq=False)
+class Lissajous(Trajectory):
+    """The paper's experiment 1: x = a (cos(w t) - 1) + x0, y = b sin(2 w t)."""
+
+    a_m: float = 2.0
+    b_m: float = 2.0
+    omega_rad_s: float = math.pi / 50.0
+    x0_m: float = 0.25
+
+    @property
+    def period_s(self) -> float:  # type: ignore[override]
+        return 2.0 * math.pi / self.omega_rad_s
+
+    def derivatives(self, t):
+        o = ops(t)
+        w, a, b = self.omega_rad_s, self.a_m, self.b_m
+        c, s = o.cos(w * t), o.sin(w * t)
+        c2, s2 = o.cos(2 * w * t), o.sin(2 * w * t)
+        return (
+            a * (c - 1.0) + self.x0_m,
+            b * s2,
+            -a * w * s,
+            2.0 * b * w * c2,
+            -a * w * w * c,
+            -4.0 * b * w * w * s2,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Hypotrochoid(Trajectory):
+    """The paper's experiment 2: x = a cos(p t) + b cos(q t), y = a sin(p t) - b sin(q t)."""
+
+    a_m: float = 0.36
+    b_m: float = 0.164
+    p_rad_s: float = 0.2
+    q_rad_s: float = 0.3
+
+    @property
+    def period_s(self) -> float:  # type: ignore[override]
+        # p = 2/10 and q = 3/10: both repeat after 2 pi / 0.1 s.
+        g = math.gcd(round(self.p_rad_s * 1e6), round(self.q_rad_s * 1e6)) / 1e6
+        return 2.0 * math.pi / g
+
+    def derivatives(self, t):
+        o = ops(t)
+        a, b, p, q = self.a_m, self.b_m, self.p_rad_s, self.q_rad_s
+        cp, sp, cq, sq = o.cos(p * t), o.sin(p * t), o.cos(q * t), o.sin(q * t)
+        return (
+            a * cp + b * cq,
+            a * sp - b * sq,
+            -a * p * sp - b * q * sq,
+            a * p * cp - b * q * cq,
+            -a * p * p * cp - b * q * q * cq,
+            -a * p * p * sp + b * q * q * sq,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Circle(Trajectory):
+    """A circle of radius r about (cx, cy), run at angular rate w, starting at angle phase."""
+
+    radius_m: float = 0.5
+    omega_rad_s: float = 0.2
+    cx_m: float = 0.0
+    cy_m: float = 0.0
+    phase_rad: float = -math.pi / 2.0
+
+    @property
+    def period_s(self) -> float:  # type: ignore[override]
+        return 2.0 * math.pi / abs(self.omega_rad_s)
+
+    def derivatives(self, t):
+        o = ops(t)
+        r, w = self.radius_m, self.omega_rad_s
+        c, s = o.cos(w * t + self.phase_rad), o.sin(w * t + self.phase_rad)
+        return (self.cx_m + r * c, self.cy_m + r * s, -r * w * s, r * w * c, -r * w * w * c, -r * w * w * s)
+
+
+@dataclass(frozen=True, eq=False)
+class Line(Trajectory):
+    """A straight line from (x0, y0) at heading theta, at constant speed v."""
+
+    speed_m_s: float = 0.2
+    heading_rad: float = 0.0
+    x0_m: float = 0.0
+    y0_m: float = 0.0
+
+    def derivatives(self, t):
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        v = self.speed_m_s
+        zero = t * 0.0
+        return (self.x0_m + v * c * t, self.y0_m + v * s * t, zero + v * c, zero + v * s, zero, zero)
+
+
+@dataclass(frozen=True, eq=False)
+class FigureEight(Trajectory):
+    """A lemniscate of Gerono: x = a sin(w t), y = a sin(w t) cos(w t), offset by (x0, y0)."""
+
+    a_m: float = 1.0
+    omega_rad_s: float = 0.1
+    x0_m: float = 0.0
+    y0_m: float = 0.0
+
+    @property
+    def period_s(self) -> float:  # type: ignore[override]
+        return 2.0 * math.pi / self.omega_rad_s
+
+    def derivatives(self, t):
+        o = ops(t)
+        a, w = self.a_m, self.omega_rad_s
+        s, c = o.sin(w * t), o.cos(w * t)
+        s2, c2 = o.sin(2 * w * t), o.cos(2 * w * t)
+        # y = (a/2) sin(2 w t)
+        return (
+            self.x0_m + a * s,
+            self.y0_m + 0.5 * a * s2,
+            a * w * c,
+            a * w * c2,
+            -a * w * w * s,
+            -2.0 * a * w * w * s2,
+        )
+
+
+class Spline(Trajectory):
+    """A natural cubic spline through timed waypoints (t_i, x_i, y_i), C2 in time.
+
+    Before the first waypoint time the curve is held at its start; after the last it goes
+    on in a straight line at the final velocity, so a run longer than the waypoints does
+    not stop dead (a stop has no heading).
+    """
+
+    def __init__(self, times_s, xs_m, ys_m) -> None:
+        t = np.asarray(times_s, dtype=float)
+        if t.ndim != 1 or t.size < 2:
+            raise ValueError(f"spline needs at least 2 waypoints, got {t.size}")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("spline waypoint times must increase strictly")
+        self._t = t
+        self._cx = self._coefficients(t, np.asarray(xs_m, dtype=float))
+        self._cy = self._coefficients(t, np.asarray(ys_m, dtype=float))
+
+    @staticmethod
+    def _coefficients(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if y.shape != t.shape:
+            raise ValueError(f"spline needs one coordinate per time, got {y.size} for {t.size}")
+        n = t.size
+        h = np.diff(t)
+        a = np.zeros((n, n))
+        rhs = np.zeros(n)
+        a[0, 0] = a[-1, -1] = 1.0  # natural ends: second derivative zero
+        for i in range(1, n - 1):
+            a[i, i - 1], a[i, i], a[i, i + 1] = h[i - 1], 2.0 * (h[i - 1] + h[i]), h[i]
+            rhs[i] = 6.0 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1])
+        m = np.linalg.solve(a, rhs)  # second derivatives at the knots
+        # per segment: y = c0 + c1 u + c2 u^2 + c3 u^3, u = t - t_i
+        c0 = y[:-1]
+        c1 = (y[1:] - y[:-1]) / h - h * (2.0 * m[:-1] + m[1:]) / 6.0
+        c2 = m[:-1] / 2.0
+        c3 = (m[1:] - m[:-1]) / (6.0 * h)
+        return np.stack([c0, c1, c2, c3], axis=1)
+
+    def _eval(self, c: np.ndarray, t):
+        tt = np.asarray(t, dtype=float)
+        i = np.clip(np.searchsorted(self._t, tt, side="right") - 1, 0, self._t.size - 2)
+        u = np.clip(tt, self._t[0], self._t[-1]) - self._t[i]
+        c0, c1, c2, c3 = c[i, 0], c[i, 1], c[i, 2], c[i, 3]
+        p = c0 + u * (c1 + u * (c2 + u * c3))
+        dp = c1 + u * (2.0 * c2 + 3.0 * u * c3)
+        ddp = 2.0 * c2 + 6.0 * u * c3
+        after = tt > self._t[-1]
+        p = np.where(after, p + dp * (tt - self._t[-1]), p)
+        ddp = np.where(after | (tt < self._t[0]), 0.0, ddp)
+        return p, dp, ddp
+
+    def derivatives(self, t):
+        x, dx, ddx = self._eval(self._cx, t)
+        y, dy, ddy = self._eval(self._cy, t)
+        out = (x, y, dx, dy, ddx, ddy)
+        if np.ndim(t) == 0:
+            return tuple(float(v) for v in out)
+        return out
+
+
+#: name -> class, for scenario files. Keys are what a user writes as `trajectory.kind`.
+TRAJECTORIES: dict[str, type[Trajectory]] = {
+    "lissajous": Lissajous,
+    "hypotrochoid": Hypotrochoid,
+    "circle": Circle,
+    "line": Line,
+    "figure_eight": FigureEight,
+    "spline": Spline,
+}
