@@ -1,0 +1,207 @@
+"""The `twin` command.
+
+    twin sim hypotrochoid --out runs/h --json
+    twin sim my_run.toml --set controller.K1=0.2 --duration 30
+    twin paper --out runs/paper
+
+User errors (a `TwinError`) print one line, `twin: <what is wrong>`, and exit 2; argparse
+usage errors exit 2 as well. Nothing is written for a run that fails before it ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from .errors import ScenarioError, TwinError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, as for every other user error
+        self.exit(2, f"twin: {message}\n")
+
+
+def _progress(enabled: bool) -> Callable[[float], None] | None:
+    if not enabled:
+        return None
+    start = time.perf_counter()
+    shown = [False]
+
+    def report(fraction: float) -> None:
+        # only for runs that last: the first second stays quiet
+        if time.perf_counter() - start < 1.0 and not shown[0]:
+            return
+        shown[0] = True
+        n = int(30 * min(1.0, fraction))
+        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {100 * fraction:5.1f} %")
+        sys.stderr.flush()
+        if fraction >= 1.0:
+            sys.stderr.write("\r" + " " * 40 + "\r")
+
+    return report
+
+
+def _run(source: str, overrides: Sequence[str], *, duration: float | None, progress: bool):
+    from .scenario import load_scenario
+    from .sim import Simulation
+
+    items = list(overrides)
+    if duration is not None:
+        if not (math.isfinite(duration) and duration > 0):
+            raise ScenarioError(f"--duration must be > 0 s, got {duration:g}")
+        items.append(f"duration_s={duration!r}")
+    scenario = load_scenario(source, items)
+    sim = Simulation(scenario)
+    cb = _progress(progress)
+    result = sim.run(progress=cb)
+    if cb is not None:
+        cb(1.0)
+    return sim, result
+
+
+def _fmt(v: Any, unit: str = "") -> str:
+    if v is None:
+        return "never"
+    if isinstance(v, float):
+        return f"{v:.4g}{unit}"
+    return f"{v}{unit}"
+
+
+def _summary(m: dict[str, Any]) -> str:
+    rows = [
+        ("scenario", m["scenario"]),
+        ("duration", _fmt(m["duration_s"], " s")),
+        ("lateral error |X2|, final", _fmt(m["lateral_error_final_m"] * 1e3, " mm")),
+        ("lateral error |X2|, mean of last 20 s", _fmt(m["lateral_error_mean_last_20s_m"] * 1e3, " mm")),
+        ("path error, mean of last 20 s", _fmt(m["path_error_mean_last_20s_m"] * 1e3, " mm")),
+    ]
+    for thr, when in m["converged_at_s"].items():
+        rows.append((f"on the path within {float(thr) * 100:g} cm from", _fmt(when, " s")))
+    for d in m["disturbances"]:
+        rows.append((f"{d['kind']} at {d['start_s']:g} s: peak path error",
+                     _fmt(None if d["peak_path_error_m"] is None else d["peak_path_error_m"] * 1e3, " mm")))
+        rows.append((f"{d['kind']} at {d['start_s']:g} s: recovered after", _fmt(d["recovered_after_s"], " s")))
+    rows += [
+        ("max wheel speed", _fmt(m["max_wheel_speed_rad_s"], " rad/s")),
+        ("saturated", _fmt(100 * m["saturated_fraction"], " %")),
+        ("wall time", f"{m['wall_time_s']:.2f} s ({m['real_time_factor']:.0f}x real time)"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from .outputs import metrics_json, prepare_out_dir, write_outputs
+
+    out = prepare_out_dir(args.out) if args.out else None
+    sim, result = _run(args.scenario, args.set, duration=args.duration, progress=sys.stderr.isatty())
+    if out is not None:
+        write_outputs(out, result.metrics, result.log, sim.rows)
+    if args.json:
+        print(metrics_json(result.metrics))
+    else:
+        print(_summary(result.metrics))
+        if out is not None:
+            print(f"  wrote {out / 'metrics.json'} and {out / 'timeseries.csv'}")
+    return 0
+
+
+def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list[tuple[str, str, str, bool]]:
+    """Each claim of the paper as (claim, paper's figure, twin's figure, holds?)."""
+    import numpy as np
+
+    rows: list[tuple[str, str, str, bool]] = []
+    mean20 = hyp["lateral_error_mean_last_20s_m"]
+    final = hyp["lateral_error_final_m"]
+    rows.append(("hypotrochoid: |X2| mean of last 20 s <= 3 mm", "< 1.2 mm at the end", f"{mean20 * 1e3:.2f} mm",
+                 mean20 <= 0.003))
+    rows.append(("hypotrochoid: |X2| final <= 5 mm", "< 1.2 mm", f"{final * 1e3:.2f} mm", final <= 0.005))
+    if hyp_log is not None:
+        t, x2 = hyp_log["t"], np.abs(hyp_log["X2"])
+        early = float(np.mean(x2[(t >= 40) & (t < 60)]))
+        rows.append(("hypotrochoid: lateral error decays", "decreasing",
+                     f"{early * 1e3:.1f} mm (40-60 s) -> {mean20 * 1e3:.2f} mm (last 20 s)", mean20 < early))
+    conv = hyp["converged_at_s"]["0.05"]
+    rows.append(("hypotrochoid: transient (path error < 5 cm from)", "about 60 s", _fmt(conv, " s"),
+                 conv is not None and conv <= 60.0))
+    trail = hyp["trailing_fraction_after_first_lap"]
+    rows.append(("hypotrochoid: robot trails B after the first round (X1 > 0)", "always behind",
+                 f"{100 * trail:.0f} % of the time", trail is not None and trail > 0.5))
+    wmax = hyp["max_wheel_speed_rad_s"]
+    rows.append(("hypotrochoid: wheel speeds within the limit", "<= 9.9 rad/s", f"{wmax:.2f} rad/s", wmax <= 9.9))
+    c01 = lis["converged_at_s"]["0.1"]
+    rows.append(("lissajous: on the path (within 10 cm) from", "< 20 s", _fmt(c01, " s"), c01 is not None and c01 <= 20))
+    block = next((d for d in lis["disturbances"] if d["kind"] == "wheel_block"), None)
+    if block is not None:
+        dev = block["peak_path_error_m"] - block["path_error_before_m"]
+        rows.append(("lissajous: the 70 s block deviates the robot (>= 1 cm)", "visible deviation",
+                     f"+{dev * 1e2:.1f} cm", dev >= 0.01))
+        rec = block["recovered_after_s"]
+        rows.append(("lissajous: back on the path (< 5 cm) after the block", "a few seconds", _fmt(rec, " s"),
+                     rec is not None and rec <= 10))
+    return rows
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    from .outputs import prepare_out_dir, write_outputs
+
+    out = prepare_out_dir(args.out) if args.out else None
+    results = {}
+    for name in ("hypotrochoid", "lissajous"):
+        print(f"running {name} ...", file=sys.stderr)
+        sim, res = _run(name, [], duration=None, progress=sys.stderr.isatty())
+        results[name] = (sim, res)
+        if out is not None:
+            (out / name).mkdir(exist_ok=True)
+            write_outputs(out / name, res.metrics, res.log, sim.rows)
+    hyp, lis = results["hypotrochoid"][1], results["lissajous"][1]
+    rows = paper_claims(hyp.metrics, lis.metrics, hyp.log)
+    header = ("claim", "paper", "twin", "")
+    table = [header] + [(c, p, t, "pass" if ok else "MISS") for c, p, t, ok in rows]
+    widths = [max(len(r[i]) for r in table) for i in range(4)]
+    lines = ["| " + " | ".join(r[i].ljust(widths[i]) for i in range(4)) + " |" for r in table]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    print("\n".join(lines))
+    if out is not None:
+        print(f"wrote {out}/hypotrochoid and {out}/lissajous")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="twin", description="Digital twin of a two-wheeled robot under a Lyapunov tracking law.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    s = sub.add_parser("sim", help="run one scenario headless and print its metrics")
+    s.add_argument("scenario", nargs="?", default="hypotrochoid",
+                   help="a built-in scenario (lissajous, hypotrochoid, circle, figure_eight, line) or a .toml file")
+    s.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
+    s.add_argument("--out", metavar="DIR", help="write metrics.json and timeseries.csv here")
+    s.add_argument("--json", action="store_true", help="print metrics.json to stdout")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. controller.K1=0.2 (repeatable)")
+    s.set_defaults(func=cmd_sim)
+    pp = sub.add_parser("paper", help="run the paper's two experiments and print paper versus twin")
+    pp.add_argument("--out", metavar="DIR", help="write each run's files under DIR/<experiment>/")
+    pp.set_defaults(func=cmd_paper)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except TwinError as e:
+        print(f"twin: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("twin: interrupted; no output files were written for the unfinished run", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

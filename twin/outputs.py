@@ -1,0 +1,72 @@
+"""Writing a run's files: metrics.json and timeseries.csv, each complete or absent.
+
+Each file is written under a temporary name in the same folder and renamed into place
+when whole (an atomic rename on POSIX), so an interrupted run never leaves a truncated
+file that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import SinkError
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.generic):
+        return _clean(x.item())
+    return x
+
+
+def metrics_json(metrics: dict[str, Any]) -> str:
+    return json.dumps(_clean(metrics), indent=2, allow_nan=False)
+
+
+def prepare_out_dir(out: str | Path) -> Path:
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
+    if not os.access(path, os.W_OK):
+        raise SinkError(f"output folder {path} is not writable")
+    return path
+
+
+def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndarray], rows: int) -> None:
+    """metrics.json and timeseries.csv (header row, one row per control period)."""
+    cols = list(log)
+    table = np.column_stack([log[c][:rows] for c in cols])
+
+    def write_csv(f) -> None:
+        f.write(",".join(cols) + "\n")
+        np.savetxt(f, table, delimiter=",", fmt="%.9g")
+
+    _atomic_write(out_dir / "timeseries.csv", write_csv)
+    _atomic_write(out_dir / "metrics.json", lambda f: f.write(metrics_json(metrics) + "\n"))

@@ -1,0 +1,324 @@
+"""Scenarios: what to run. Built-in ones by name, user ones from TOML, tweaked by --set.
+
+    sc = load_scenario("hypotrochoid")                     # built-in
+    sc = load_scenario("my_run.toml", overrides=["controller.K1=0.2", "duration_s=60"])
+
+A scenario file (every table and key optional except `trajectory.kind`):
+
+    name = "circle test"
+    duration_s = 60.0
+    model = "scene"                  # a model name or a path to an MJCF file
+    seed = 0                         # for noise disturbances
+    [trajectory]                     # kind plus that class's parameters (SI units)
+    kind = "circle"
+    radius_m = 0.5
+    [initial_pose]
+    x_m = 0.0
+    y_m = 0.0
+    theta_rad = 0.0
+    [controller]
+    K1 = 0.1
+    K2 = 2.5
+    steering_hold = false
+    pose_source = "odometry"         # or "truth"
+    [firmware]                       # defaults from the model's <custom> numerics
+    kp = 0.0127
+    ki = 0.1573
+    kd = 0.0
+    rate_hz = 200.0
+    watchdog_s = 0.2
+    [timing]
+    physics_timestep_s = 0.001       # default: the MJCF's <option timestep>
+    control_rate_hz = 100.0
+    [[disturbances]]
+    kind = "wheel_block"
+    start_s = 70.0
+    duration_s = 1.5
+    wheel = "right"
+
+Unknown keys are errors, with a "did you mean". Everything is checked here, before a
+model is compiled, and raised as `ScenarioError` with one line naming the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from controllers.trajectories import TRAJECTORIES, Trajectory
+
+from .disturbances import DISTURBANCES, Disturbance
+from .errors import ScenarioError
+
+BUILTIN: dict[str, dict[str, Any]] = {
+    # Paper, experiment 1: the Lissajous curve, a hand on the right wheel at 70 s.
+    # Assumed: the hand stays 1.5 s ("a short period").
+    "lissajous": {
+        "name": "lissajous",
+        "duration_s": 100.0,
+        "trajectory": {"kind": "lissajous"},
+        "disturbances": [{"kind": "wheel_block", "start_s": 70.0, "duration_s": 1.5, "wheel": "right"}],
+    },
+    # Paper, experiment 2: the hypotrochoid over 150 s.
+    "hypotrochoid": {"name": "hypotrochoid", "duration_s": 150.0, "trajectory": {"kind": "hypotrochoid"}},
+    "circle": {"name": "circle", "duration_s": 60.0, "trajectory": {"kind": "circle"}},
+    "figure_eight": {"name": "figure_eight", "duration_s": 80.0, "trajectory": {"kind": "figure_eight"}},
+    "line": {"name": "line", "duration_s": 20.0, "trajectory": {"kind": "line"}},
+}
+
+_TOP = {"name", "duration_s", "model", "seed", "trajectory", "initial_pose", "controller", "firmware", "timing",
+        "disturbances"}
+_SECTIONS = {
+    "initial_pose": {"x_m", "y_m", "theta_rad"},
+    "controller": {"K1", "K2", "steering_hold", "pose_source"},
+    "firmware": {"kp", "ki", "kd", "rate_hz", "watchdog_s"},
+    "timing": {"physics_timestep_s", "control_rate_hz"},
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    trajectory: Trajectory
+    trajectory_kind: str
+    model: str = "scene"
+    seed: int = 0
+    x0_m: float = 0.0
+    y0_m: float = 0.0
+    theta0_rad: float = 0.0
+    K1: float = 0.1
+    K2: float = 2.5
+    steering_hold: bool = False
+    pose_source: str = "odometry"
+    kp: float | None = None
+    ki: float | None = None
+    kd: float | None = None
+    firmware_rate_hz: float | None = None
+    watchdog_s: float | None = None
+    physics_timestep_s: float | None = None
+    control_rate_hz: float | None = None
+    disturbances: tuple[Disturbance, ...] = ()
+
+
+def _hint(key: str, known) -> str:
+    m = difflib.get_close_matches(key, sorted(known), n=1)
+    return f" (did you mean '{m[0]}'?)" if m else ""
+
+
+def _unknown(where: str, key: str, known) -> ScenarioError:
+    return ScenarioError(f"unknown key '{where}{key}'{_hint(key, known)}")
+
+
+def _number(where: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"'{where}' must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ScenarioError(f"'{where}' must be finite, got {value!r}")
+    if positive and not v > 0:
+        raise ScenarioError(f"'{where}' must be > 0, got {value!r}")
+    if nonneg and v < 0:
+        raise ScenarioError(f"'{where}' must be >= 0, got {value!r}")
+    return v
+
+
+def _table(raw: dict, key: str) -> dict:
+    t = raw.get(key, {})
+    if not isinstance(t, dict):
+        raise ScenarioError(f"'{key}' must be a table, got {t!r}")
+    return t
+
+
+def _build_trajectory(spec: Any) -> tuple[str, Trajectory]:
+    if not isinstance(spec, dict) or "kind" not in spec:
+        raise ScenarioError("'trajectory.kind' is required (one of " + ", ".join(TRAJECTORIES) + ")")
+    spec = dict(spec)
+    kind = spec.pop("kind")
+    if kind not in TRAJECTORIES:
+        raise ScenarioError(f"unknown trajectory kind '{kind}'{_hint(str(kind), TRAJECTORIES)}")
+    cls = TRAJECTORIES[kind]
+    if kind == "spline":
+        known = {"times_s", "xs_m", "ys_m"}
+    else:
+        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    for k, v in spec.items():
+        if k not in known:
+            raise _unknown("trajectory.", k, known)
+        if kind != "spline":
+            _number(f"trajectory.{k}", v)
+    for k in ("omega_rad_s", "p_rad_s", "q_rad_s"):
+        if k in spec and spec[k] == 0:
+            raise ScenarioError(f"'trajectory.{k}' must not be 0")
+    try:
+        return kind, cls(**spec)
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"trajectory: {e}") from None
+
+
+def _build_disturbance(i: int, spec: Any) -> Disturbance:
+    where = f"disturbances[{i}]"
+    if not isinstance(spec, dict) or "kind" not in spec:
+        raise ScenarioError(f"'{where}.kind' is required (one of {', '.join(DISTURBANCES)})")
+    spec = dict(spec)
+    kind = spec.pop("kind")
+    if kind not in DISTURBANCES:
+        raise ScenarioError(f"unknown disturbance kind '{kind}'{_hint(str(kind), DISTURBANCES)}")
+    cls = DISTURBANCES[kind]
+    known = {f.name for f in fields(cls)}
+    for k, v in spec.items():
+        if k not in known:
+            raise _unknown(f"{where}.", k, known)
+        if isinstance(v, list):
+            spec[k] = tuple(_number(f"{where}.{k}", x) for x in v)
+        elif k in ("wheel",):
+            if not isinstance(v, str):
+                raise ScenarioError(f"'{where}.{k}' must be a string, got {v!r}")
+        elif k == "open_circuit":
+            if not isinstance(v, bool):
+                raise ScenarioError(f"'{where}.{k}' must be true or false, got {v!r}")
+        else:
+            _number(f"{where}.{k}", v)
+    try:
+        return cls(**spec)
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"{where}: {e}") from None
+
+
+def from_dict(raw: dict[str, Any]) -> Scenario:
+    """Validate a scenario given as nested dicts (a parsed TOML file)."""
+    for k in raw:
+        if k not in _TOP:
+            raise _unknown("", k, _TOP)
+    for section, known in _SECTIONS.items():
+        for k in _table(raw, section):
+            if k not in known:
+                raise _unknown(f"{section}.", k, known)
+    kind, traj = _build_trajectory(raw.get("trajectory"))
+    pose, ctl, fw, tm = (_table(raw, s) for s in ("initial_pose", "controller", "firmware", "timing"))
+    name = raw.get("name", kind)
+    if not isinstance(name, str) or not name:
+        raise ScenarioError(f"'name' must be a non-empty string, got {name!r}")
+    model = raw.get("model", "scene")
+    if not isinstance(model, str):
+        raise ScenarioError(f"'model' must be a string (a name or a path), got {model!r}")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ScenarioError(f"'seed' must be an integer, got {seed!r}")
+    hold = ctl.get("steering_hold", False)
+    if not isinstance(hold, bool):
+        raise ScenarioError(f"'controller.steering_hold' must be true or false, got {hold!r}")
+    source = ctl.get("pose_source", "odometry")
+    if source not in ("odometry", "truth"):
+        raise ScenarioError(f"'controller.pose_source' must be 'odometry' or 'truth', got {source!r}")
+    dist = raw.get("disturbances", [])
+    if not isinstance(dist, list):
+        raise ScenarioError(f"'disturbances' must be an array of tables, got {dist!r}")
+
+    def opt(table: dict, section: str, key: str, **kw: bool) -> float | None:
+        return _number(f"{section}.{key}", table[key], **kw) if key in table else None
+
+    return Scenario(
+        name=name,
+        duration_s=_number("duration_s", raw.get("duration_s", 60.0), positive=True),
+        trajectory=traj,
+        trajectory_kind=kind,
+        model=model,
+        seed=seed,
+        x0_m=_number("initial_pose.x_m", pose.get("x_m", 0.0)),
+        y0_m=_number("initial_pose.y_m", pose.get("y_m", 0.0)),
+        theta0_rad=_number("initial_pose.theta_rad", pose.get("theta_rad", 0.0)),
+        K1=_number("controller.K1", ctl.get("K1", 0.1), positive=True),
+        K2=_number("controller.K2", ctl.get("K2", 2.5), positive=True),
+        steering_hold=hold,
+        pose_source=source,
+        kp=opt(fw, "firmware", "kp", nonneg=True),
+        ki=opt(fw, "firmware", "ki", nonneg=True),
+        kd=opt(fw, "firmware", "kd", nonneg=True),
+        firmware_rate_hz=opt(fw, "firmware", "rate_hz", positive=True),
+        watchdog_s=opt(fw, "firmware", "watchdog_s", positive=True),
+        physics_timestep_s=opt(tm, "timing", "physics_timestep_s", positive=True),
+        control_rate_hz=opt(tm, "timing", "control_rate_hz", positive=True),
+        disturbances=tuple(_build_disturbance(i, d) for i, d in enumerate(dist)),
+    )
+
+
+def _parse_value(text: str) -> Any:
+    """A --set value as TOML (numbers, booleans, arrays, quoted strings), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(raw: dict[str, Any], item: str) -> None:
+    """Apply one `--set key=value` (dotted key, e.g. controller.K1=0.2) in place."""
+    key, sep, value = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"--set needs key=value, got '{item}'")
+    parts = key.split(".")
+    if parts[0] == "disturbances" and len(parts) == 3 and parts[1].isdigit():
+        lst = raw.get("disturbances", [])
+        i = int(parts[1])
+        if i >= len(lst):
+            raise ScenarioError(f"--set {key}: the scenario has {len(lst)} disturbance(s)")
+        lst[i][parts[2]] = _parse_value(value)
+        return
+    if len(parts) == 1:
+        if parts[0] not in _TOP or parts[0] in _SECTIONS or parts[0] in ("trajectory", "disturbances"):
+            raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
+        raw[parts[0]] = _parse_value(value)
+        return
+    if len(parts) != 2 or parts[0] not in set(_SECTIONS) | {"trajectory"}:
+        raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
+    section, name = parts
+    if section in _SECTIONS and name not in _SECTIONS[section]:
+        raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
+    table = raw.setdefault(section, {})
+    if not isinstance(table, dict):
+        raise ScenarioError(f"'{section}' must be a table")
+    table[name] = _parse_value(value)
+
+
+def _settable() -> list[str]:
+    keys = ["name", "duration_s", "model", "seed"]
+    for s, ks in _SECTIONS.items():
+        keys += [f"{s}.{k}" for k in ks]
+    return keys
+
+
+def load_raw(name_or_file: str) -> dict[str, Any]:
+    """The scenario as nested dicts: a built-in by name, or a TOML file by path."""
+    if name_or_file in BUILTIN:
+        return copy.deepcopy(BUILTIN[name_or_file])
+    path = Path(name_or_file)
+    if path.suffix.lower() != ".toml":
+        raise ScenarioError(
+            f"unknown scenario '{name_or_file}'{_hint(name_or_file, BUILTIN)}; "
+            f"built-in: {', '.join(BUILTIN)}, or a .toml file"
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"cannot read scenario file {path}: {e}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"malformed TOML in {path}: {e}") from None
+    raw.setdefault("name", path.stem)
+    return raw
+
+
+def load_scenario(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    raw = load_raw(name_or_file)
+    for item in overrides:
+        apply_override(raw, item)
+    return from_dict(raw)
