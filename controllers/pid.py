@@ -10,10 +10,11 @@ duty units), the filtered derivative term and the previous error; returned, neve
 hidden. Parameters: gains in duty per rad/s (kp), per rad (ki), per rad/s^2 (kd).
 
 u = kp e + I + D, with
-- I += ki e dt, by conditional integration (clamping): the integrator does not move
-  while the output is saturated and the error would drive it further in. A blocked wheel
-  (the paper's hand at 70 s) then leaves I where it stood at saturation instead of
-  winding up, and the robot does not lunge when the wheel is let go.
+- I += ki e dt, with clamping anti-windup (conditional integration): while the error
+  pushes the output into a limit, the integral rises only until the output reaches the
+  limit and then stops. A blocked wheel (the paper's hand at 70 s) leaves I at the value
+  that just saturates the duty instead of winding up, so the robot does not lunge when
+  the wheel is let go.
 - D = kd de/dt through a first-order filter of time constant kd / (kp N), N = 10
   (backward Euler), only when kd > 0: a raw difference of quantized encoder speeds is
   all noise.
@@ -64,13 +65,21 @@ def pid_step(error, state: PIDState, p: PIDParams):
     else:
         d = 0.0 * error
     i_next = state.integral + p.ki * error * p.dt_s
-    u_next = p.kp * error + i_next + d
-    # clamping: keep the old integral where the new one would push past a limit
-    if is_scalar(u_next):
-        winding = (u_next > p.u_max and error > 0) or (u_next < p.u_min and error < 0)
-        integral = state.integral if winding else i_next
+    # clamping: the integral may rise only until the output reaches its limit, and never
+    # further while the error pushes that way (it may always move back)
+    pd = p.kp * error + d
+    hi, lo = p.u_max - pd, p.u_min - pd
+    if is_scalar(i_next):
+        if error > 0 and i_next > hi:
+            integral = min(i_next, max(state.integral, hi))
+        elif error < 0 and i_next < lo:
+            integral = max(i_next, min(state.integral, lo))
+        else:
+            integral = i_next
     else:
-        winding = ((u_next > p.u_max) & (error > 0)) | ((u_next < p.u_min) & (error < 0))
-        integral = np.where(winding, state.integral, i_next)
+        up = (error > 0) & (i_next > hi)
+        down = (error < 0) & (i_next < lo)
+        integral = np.where(up, np.minimum(i_next, np.maximum(state.integral, hi)),
+                            np.where(down, np.maximum(i_next, np.minimum(state.integral, lo)), i_next))
     u = clip(p.kp * error + integral + d, p.u_min, p.u_max)
     return u, PIDState(integral, d, error)

@@ -117,9 +117,9 @@ def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list
     rows: list[tuple[str, str, str, bool]] = []
     mean20 = hyp["lateral_error_mean_last_20s_m"]
     final = hyp["lateral_error_final_m"]
-    rows.append(("hypotrochoid: |X2| mean of last 20 s <= 3 mm", "< 1.2 mm at the end", f"{mean20 * 1e3:.2f} mm",
+    rows.append(("hypotrochoid: abs(X2) mean of last 20 s <= 3 mm", "< 1.2 mm at the end", f"{mean20 * 1e3:.2f} mm",
                  mean20 <= 0.003))
-    rows.append(("hypotrochoid: |X2| final <= 5 mm", "< 1.2 mm", f"{final * 1e3:.2f} mm", final <= 0.005))
+    rows.append(("hypotrochoid: abs(X2) final <= 5 mm", "< 1.2 mm", f"{final * 1e3:.2f} mm", final <= 0.005))
     if hyp_log is not None:
         t, x2 = hyp_log["t"], np.abs(hyp_log["X2"])
         early = float(np.mean(x2[(t >= 40) & (t < 60)]))

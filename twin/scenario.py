@@ -69,6 +69,17 @@ BUILTIN: dict[str, dict[str, Any]] = {
     "circle": {"name": "circle", "duration_s": 60.0, "trajectory": {"kind": "circle"}},
     "figure_eight": {"name": "figure_eight", "duration_s": 80.0, "trajectory": {"kind": "figure_eight"}},
     "line": {"name": "line", "duration_s": 20.0, "trajectory": {"kind": "line"}},
+    # A push from the side while driving straight, hard enough (15 N against ~12 N of
+    # tire grip) to slide the robot. Odometry cannot see a slide, so this one feeds the
+    # law the true pose, as an external tracker (a camera) would; with odometry the
+    # robot drives on, offset and turned, believing it is on the line.
+    "shove": {
+        "name": "shove",
+        "duration_s": 40.0,
+        "trajectory": {"kind": "line"},
+        "controller": {"pose_source": "truth"},
+        "disturbances": [{"kind": "shove", "start_s": 3.0, "duration_s": 0.1, "force_n": [0.0, 15.0]}],
+    },
 }
 
 _TOP = {"name", "duration_s", "model", "seed", "trajectory", "initial_pose", "controller", "firmware", "timing",

@@ -140,9 +140,21 @@ class Simulation:
     # -- the loop ------------------------------------------------------------------
 
     def run(self, progress: Callable[[float], None] | None = None) -> Result:
+        """Run the scenario to its end. Raises SimulationDiverged with the time."""
         if self._ran:
             raise RuntimeError("a Simulation runs once; build a new one")
         self._ran = True
+        # MuJoCo prints its warnings; the user gets one line from us instead, so they are
+        # collected for the run (the handler is process-wide: one run at a time)
+        warnings: list[str] = []
+        previous_handler = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(warnings.append)
+        try:
+            return self._run(progress, warnings)
+        finally:
+            mujoco.set_mju_user_warning(previous_handler)
+
+    def _run(self, progress: Callable[[float], None] | None, warnings: list[str]) -> Result:
         sc, m, d, fw, r = self.scenario, self.model, self.data, self.firmware, self.robot
         wall0 = time.perf_counter()
         r.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
@@ -162,7 +174,7 @@ class Simulation:
         n_phys = self.n_phys_per_tick
         supply = self.supply_v
         vf, oc, noise = self.voltage_factor, self.open_circuit, self.encoder_noise_std
-        badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        warn_bad = d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
         pending = sorted(sc.disturbances, key=lambda x: x.start_s)
         active: list = []
 
@@ -235,9 +247,10 @@ class Simulation:
                 d.ctrl[al] = gear_k[0] * d.qvel[dl] if oc[0] else duty_l * supply * vf[0]
                 d.ctrl[ar] = gear_k[1] * d.qvel[dr] if oc[1] else duty_r * supply * vf[1]
                 mujoco.mj_step(m, d, nstep=n_phys)
-            if d.warning[badqacc].number > 0 or not math.isfinite(d.qpos[q0]):
-                raise SimulationDiverged(d.time, "MuJoCo reported bad accelerations (NaN or huge qacc); "
-                                         "check the timestep, gains and disturbance forces")
+                if warn_bad.number > 0:
+                    # MuJoCo has already reset the state; the tick's time is the news
+                    text = warnings[-1].strip().rstrip(".") if warnings else "bad accelerations"
+                    raise SimulationDiverged(tt + dt_tick, f"MuJoCo: {text}; check the timestep, gains and forces")
         for dist in active:
             dist.stop(self)
         metrics = compute_metrics(self, wall_time_s=time.perf_counter() - wall0)

@@ -44,7 +44,12 @@
              turns at the paper's 9.9 rad/s at 12 V instead of the ideal 10.47. No Coulomb
              term: the paper gives nothing to size one by, and a guessed deadband would
              shape the slow V-turns of experiment 2 more than any other assumption. -->
-        <joint type="hinge" axis="0 1 0" damping="0.0187"/>
+        <!-- Dry friction on the wheel joint is zero here; the wheel_block disturbance
+             sets one at run time (a hand on the tire). A hand grips hard: 2 ms and a
+             near-rigid impedance leave a blocked wheel creeping at ~0.002 rad/s under
+             the full stall torque, against 0.23 rad/s at MuJoCo's defaults. -->
+        <joint type="hinge" axis="0 1 0" damping="0.0187"
+               solreffriction="0.002 1" solimpfriction="0.99 0.999 0.001 0.5 2"/>
         <!-- Motor side, 37 mm 12 V class with a 100:1 gear: 12 V, 0.034 N m stall,
              1047 rad/s (10000 rpm) no-load, giving 10.47 rad/s at the wheel ideally.
              Rotor inertia 1.5e-6 kg m^2 (about 15 g cm^2, a 37 mm can motor),

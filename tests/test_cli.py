@@ -1,0 +1,133 @@
+"""`twin` as a user meets it: in process through main(), and a few real processes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from twin.cli import main
+
+
+def test_sim_writes_metrics_and_timeseries(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["sim", "circle", "--duration", "5", "--out", str(out), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    on_disk = json.loads((out / "metrics.json").read_text())
+    assert printed["scenario"] == on_disk["scenario"] == "circle"
+    for key in ("lateral_error_final_m", "lateral_error_mean_last_20s_m", "path_error_final_m",
+                "path_error_mean_last_20s_m", "converged_at_s", "disturbances", "max_wheel_speed_rad_s",
+                "max_abs_v1_m_s", "max_abs_omega1_rad_s", "saturated_fraction", "V_initial", "V_max", "V_final",
+                "wall_time_s", "real_time_factor", "duration_s"):
+        assert key in on_disk, key
+    assert set(on_disk["converged_at_s"]) == {"0.1", "0.05", "0.02"}
+    with open(out / "timeseries.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    header = rows[0]
+    for col in ("t", "x_ref", "y_ref", "theta_ref", "x", "y", "theta", "x_odom", "y_odom", "theta_odom",
+                "X1", "X2", "X3", "rho", "path_error", "V", "Vdot", "v1", "omega1",
+                "wL_cmd", "wR_cmd", "wL_meas", "wR_meas", "duty_L", "duty_R", "current_L", "current_R"):
+        assert col in header, col
+    assert len(rows) == 1 + 5 * 100 + 1  # 100 Hz control, both ends included
+    data = np.array(rows[1:], dtype=float)
+    assert np.all(np.isfinite(data))
+    assert not list(out.glob(".*partial"))
+
+
+def test_sim_human_summary(capsys):
+    assert main(["sim", "line", "--duration", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "lateral error" in out and "line" in out
+
+
+def test_toml_scenario_with_disturbances(tmp_path, capsys):
+    f = tmp_path / "my.toml"
+    f.write_text(
+        'name = "mine"\nduration_s = 12.0\n[trajectory]\nkind = "circle"\nradius_m = 0.4\n'
+        "[controller]\nK1 = 0.2\n"
+        '[[disturbances]]\nkind = "shove"\nstart_s = 6.0\nduration_s = 0.2\nforce_n = [0.0, 20.0]\n'
+    )
+    assert main(["sim", str(f), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["scenario"] == "mine" and m["gains"]["K1"] == 0.2
+    (d,) = m["disturbances"]
+    assert d["kind"] == "shove" and d["peak_path_error_m"] > d["path_error_before_m"]
+
+
+BAD = [
+    (["sim", "hypotrochoide"], "did you mean 'hypotrochoid'"),
+    (["sim", "line", "--set", "controller.K3=1"], "unknown --set key 'controller.K3'"),
+    (["sim", "line", "--set", "controller.K1=-1"], "'controller.K1' must be > 0"),
+    (["sim", "line", "--set", "controller.K1=abc"], "'controller.K1' must be a number"),
+    (["sim", "line", "--set", "firmware.rate_hz=0"], "'firmware.rate_hz' must be > 0"),
+    (["sim", "line", "--set", "timing.control_rate_hz=-5"], "'timing.control_rate_hz' must be > 0"),
+    (["sim", "line", "--set", "timing.physics_timestep_s=0.0007"], "whole number of physics steps"),
+    (["sim", "line", "--set", "timing.control_rate_hz=300"], "whole number of firmware periods"),
+    (["sim", "line", "--set", "nonsense"], "--set needs key=value"),
+    (["sim", "line", "--set", 'model="nowhere/robot.xml"'], "model file not found"),
+    (["sim", "line", "--duration", "-1"], "--duration must be > 0"),
+    (["sim", "shove", "--set", "disturbances.0.force_n=[1e12, 0.0]"], "simulation diverged at t = 3.005 s"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD, ids=[" ".join(a[1:]) for a, _ in BAD])
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("twin: "), err
+    assert message in err
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("duration_s = [", "malformed TOML"),
+        ('[trajectory]\nkind = "circle"\nradius = 1\n', "unknown key 'trajectory.radius'"),
+        ('durations = 3\n[trajectory]\nkind = "line"\n', "unknown key 'durations'"),
+        ("duration_s = 3\n", "'trajectory.kind' is required"),
+        ('duration_s = "long"\n[trajectory]\nkind = "line"\n', "'duration_s' must be a number"),
+        ('[trajectory]\nkind = "line"\n[[disturbances]]\nkind = "earthquake"\n', "unknown disturbance kind"),
+        ('[trajectory]\nkind = "line"\n[[disturbances]]\nkind = "wheel_block"\nwheel = "middle"\n', "wheel must be"),
+    ],
+)
+def test_bad_scenario_files_exit_2(tmp_path, text, message, capsys):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    assert main(["sim", str(f), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not (out / "metrics.json").exists()
+
+
+def test_missing_scenario_file_and_broken_model(tmp_path, capsys):
+    assert main(["sim", str(tmp_path / "none.toml")]) == 2
+    assert "scenario file not found" in capsys.readouterr().err
+    broken = tmp_path / "robot.xml"
+    broken.write_text("<mujoco><worldbody>")
+    assert main(["sim", "line", "--set", f'model="{broken}"']) == 2
+    assert "does not compile" in capsys.readouterr().err
+
+
+def test_real_process_exit_codes_and_no_traceback():
+    ok = subprocess.run([sys.executable, "-m", "twin.cli", "sim", "line", "--duration", "1", "--json"],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0 and json.loads(ok.stdout)["duration_s"] == 1.0
+    assert ok.stderr == ""  # not a terminal: no progress bar
+    bad = subprocess.run([sys.executable, "-m", "twin.cli", "sim", "--set", "controller.K1=0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and bad.stderr.count("\n") == 1
+    usage = subprocess.run([sys.executable, "-m", "twin.cli", "fly"], capture_output=True, text=True, timeout=120)
+    assert usage.returncode == 2 and "Traceback" not in usage.stderr
+
+
+def test_paper_prints_the_comparison_table(tmp_path, capsys):
+    assert main(["paper", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| claim" in out and "MISS" not in out, out
+    assert (tmp_path / "hypotrochoid" / "metrics.json").exists()
+    assert (tmp_path / "lissajous" / "timeseries.csv").exists()
