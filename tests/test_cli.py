@@ -131,3 +131,15 @@ def test_paper_prints_the_comparison_table(tmp_path, capsys):
     assert "| claim" in out and "MISS" not in out, out
     assert (tmp_path / "hypotrochoid" / "metrics.json").exists()
     assert (tmp_path / "lissajous" / "timeseries.csv").exists()
+
+
+def test_installed_package_finds_its_models_from_any_folder(tmp_path):
+    # run outside the source tree: only the installed package (and its package data) is
+    # on the path, as for a user after `pip install .`
+    probe = subprocess.run([sys.executable, "-c", "import models, twin; print(models.locate('scene'))"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0, probe.stderr
+    assert "site-packages" in probe.stdout or "dist-packages" in probe.stdout, probe.stdout
+    run = subprocess.run([sys.executable, "-m", "twin.cli", "sim", "line", "--duration", "1", "--json"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
