@@ -56,10 +56,13 @@
              reflected as 1.5e-2 kg m^2 at the wheel through gear squared. -->
         <dcmotor gear="100" nominal="12 0.034 1047" armature="1.5e-6" ctrlrange="-12 12"/>
       </default>
+      <!-- Menagerie's convention: visual geoms in group 2 with no contact and no mass,
+           collision geoms in group 3, so a viewer can show either. -->
       <default class="visual">
         <geom group="2" contype="0" conaffinity="0" density="0"/>
       </default>
       <default class="collision">
+        <!-- group 3: collision (see above) -->
         <geom group="3"/>
         <default class="tire">
           <!-- Rubber on a smooth floor: sliding friction 1.0. condim 3: the tread has no
@@ -87,11 +90,15 @@
       <freejoint name="root"/>
       <!-- Assumed 1.1 kg: plate, two ~0.2 kg gearmotors, a 12 V battery pack, the board.
            Its centre is 30 mm behind the axle so about 30 % of the weight is on the
-           caster, enough to keep the robot from pitching forward under braking. -->
+           caster, enough to keep the robot from pitching forward under braking.
+           Box 180 x 140 x 50 mm (assumed): room for the board and pack between the
+           wheels, its underside 40 mm above the floor. No contact: only the tires and
+           the caster touch the floor. -->
       <geom name="chassis" class="collision" type="box" size="0.09 0.07 0.025"
             pos="-0.03 0 0.015" mass="1.1" contype="0" conaffinity="0"/>
       <geom name="chassis_visual" class="visual" type="box" size="0.09 0.07 0.025"
             pos="-0.03 0 0.015" rgba="0.25 0.3 0.35 1"/>
+      <!-- A 40 mm orange bar on top, pointing forward: the heading, at a glance. -->
       <geom name="heading_marker" class="visual" type="box" size="0.02 0.005 0.002"
             pos="0.04 0 0.041" rgba="0.9 0.5 0.1 1"/>
       <!-- The caster ball: radius 12.5 mm, 100 mm behind the axle, its bottom at z = 0. -->
@@ -109,6 +116,7 @@
              (measured: yaw rate 1.4 % under the kinematic figure at 20 mm; odometry
              drift over experiment 2 of 4.7 mm at 2 mm, 2.0 mm at 0.4 mm). -->
         <geom name="left_wheel" class="tire" size="0.0505 0.0002" zaxis="0 1 0" mass="0.05"/>
+        <!-- Visual: the full 20 mm tire, and a spoke so the rotation shows. -->
         <geom name="left_wheel_visual" class="visual" type="cylinder" size="0.0505 0.01"
               zaxis="0 1 0" rgba="0.1 0.1 0.1 1"/>
         <geom name="left_wheel_spoke" class="visual" type="box" size="0.04 0.0105 0.004"
@@ -116,6 +124,7 @@
       </body>
       <body name="right_wheel" pos="0 -0.091 0">
         <joint name="right_wheel" class="wheel"/>
+        <!-- The mirror of the left wheel: same tire, same visuals. -->
         <geom name="right_wheel" class="tire" size="0.0505 0.0002" zaxis="0 1 0" mass="0.05"/>
         <geom name="right_wheel_visual" class="visual" type="cylinder" size="0.0505 0.01"
               zaxis="0 1 0" rgba="0.1 0.1 0.1 1"/>
@@ -142,6 +151,7 @@
   </sensor>
 
   <keyframe>
+    <!-- At the origin, heading +x, the axle at wheel-radius height, wheels at 0 rad. -->
     <key name="home" qpos="0 0 0.0505 1 0 0 0 0 0"/>
   </keyframe>
 </mujoco>

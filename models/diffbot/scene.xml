@@ -12,6 +12,8 @@
        robot). -->
   <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
 
+  <!-- The viewer's framing: both experiments stay within about 1.5 m of the origin
+       but the Lissajous, which reaches x = -3.75 m. -->
   <statistic center="0 0 0.1" extent="1.5"/>
 
   <visual>
@@ -27,9 +29,11 @@
   </asset>
 
   <worldbody>
+    <!-- One overhead light, like a lab ceiling. -->
     <light pos="0 0 3" dir="0 0 -1" directional="true"/>
     <!-- Friction on the floor is left to the geoms that touch it: the tire and caster
          classes carry priority 1, so their values rule each contact. -->
+    <!-- 10 m x 10 m: room for the 4 m by 4 m Lissajous and a robot that strays. -->
     <geom name="floor" type="plane" size="5 5 0.05" material="grid"/>
   </worldbody>
 </mujoco>
