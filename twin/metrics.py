@@ -130,6 +130,7 @@ def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
             "recovered_after_s": None if rec_at is None else max(0.0, rec_at - d.end_s),
         })
 
+    fw = sim.firmware.config
     v1r, omr = log["v1_raw"][:n], log["omega1_raw"][:n]
     num = sim.robot.numerics
     sat = (np.abs(v1r) > num["v1_max_m_s"]) | (np.abs(omr) > num["omega1_max_rad_s"]) | (log["wheel_scale"][:n] < 1.0)
@@ -140,8 +141,7 @@ def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
         "trajectory": sc.trajectory_kind,
         "duration_s": float(sc.duration_s),
         "pose_source": sc.pose_source,
-        "gains": {"K1": sc.K1, "K2": sc.K2, **{k: v for k, v in
-                  (("kp", sim.firmware.config.kp), ("ki", sim.firmware.config.ki), ("kd", sim.firmware.config.kd))}},
+        "gains": {"K1": sc.K1, "K2": sc.K2, "kp": fw.kp, "ki": fw.ki, "kd": fw.kd},
         "rates": {"physics_timestep_s": sim.timestep_s, "firmware_rate_hz": sim.firmware_rate_hz,
                   "control_rate_hz": sim.control_rate_hz},
         "lateral_error_final_m": _f(lat[-1]),

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import mujoco
 import numpy as np
 
+from controllers._ops import wrap_angle
 from controllers.lyapunov import LyapunovParams
 from controllers.tracking import TrackingParams, TrackingState, tracking_step
 
@@ -202,9 +203,7 @@ class Simulation:
             qw, qz = d.qpos[q0 + 3], d.qpos[q0 + 6]
             qx, qy = d.qpos[q0 + 4], d.qpos[q0 + 5]
             yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            dyaw = yaw - yaw_prev
-            dyaw -= 2.0 * math.pi * math.floor((dyaw + math.pi) / (2.0 * math.pi))
-            theta_true += dyaw
+            theta_true += wrap_angle(yaw - yaw_prev)
             yaw_prev = yaw
             xt, yt = float(d.qpos[q0]), float(d.qpos[q0 + 1])
             ref = traj.sample(t, unwrap=False)
