@@ -48,14 +48,16 @@ def reference_polyline(trajectory, horizon_s: float) -> np.ndarray:
     return np.column_stack([np.broadcast_to(x, t.shape), np.broadcast_to(y, t.shape)])
 
 
-def path_error(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+def path_error(points: np.ndarray, poly: np.ndarray, *, tree: cKDTree | None = None) -> np.ndarray:
     """Distance (m) from each point (n, 2) to the polyline (m, 2).
 
     The nearest vertex comes from a KD-tree (scipy's cKDTree: O(log m) a query where a
     brute-force search over a 20 m Lissajous at 1 mm is 20 000 distances a point); the
-    two segments at that vertex then give the distance to the curve itself.
+    two segments at that vertex then give the distance to the curve itself. Pass the
+    `tree` of `poly` to reuse it across calls (live logging queries a run in slices).
     """
-    tree = cKDTree(poly)
+    if tree is None:
+        tree = cKDTree(poly)
     _, idx = tree.query(points)
     best = np.full(len(points), np.inf)
     for a_off, b_off in ((-1, 0), (0, 1)):
@@ -87,17 +89,26 @@ def _f(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
+def fill_truth_errors(sim: Simulation, lo: int, hi: int) -> None:
+    """Fill rows [lo, hi) of the log's truth columns: theta_ref unwrapped, and X1, X2, X3
+    (eq. 3) and rho from the true pose. A pure function of each row, so filling in
+    slices (live logging) and all at once (metrics) gives the same numbers."""
+    log = sim.log
+    ref = sim.scenario.trajectory.sample(log["t"][lo:hi])
+    log["theta_ref"][lo:hi] = ref.theta
+    X1, X2, X3 = tracking_error(log["x"][lo:hi], log["y"][lo:hi], log["theta"][lo:hi], ref.x, ref.y, ref.theta)
+    log["X1"][lo:hi], log["X2"][lo:hi], log["X3"][lo:hi] = X1, X2, X3
+    log["rho"][lo:hi] = np.hypot(X1, X2)
+
+
 def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
     """Fill the log's truth-derived columns and return the metrics dictionary."""
     sc = sim.scenario
     log = sim.log
     n = sim.rows
     t = log["t"][:n]
-    ref = sc.trajectory.sample(t)
-    log["theta_ref"][:n] = ref.theta
-    X1, X2, X3 = tracking_error(log["x"][:n], log["y"][:n], log["theta"][:n], ref.x, ref.y, ref.theta)
-    log["X1"][:n], log["X2"][:n], log["X3"][:n] = X1, X2, X3
-    log["rho"][:n] = np.hypot(X1, X2)
+    fill_truth_errors(sim, 0, n)
+    X1, X2 = log["X1"][:n], log["X2"][:n]
     poly = reference_polyline(sc.trajectory, sc.duration_s)
     perr = path_error(np.column_stack([log["x"][:n], log["y"][:n]]), poly)
     log["path_error"][:n] = perr

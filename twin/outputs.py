@@ -19,10 +19,21 @@ import numpy as np
 from .errors import SinkError
 
 
-def _atomic_write(path: Path, write) -> None:
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: Path, write, *, binary: bool = False) -> None:
+    """Call write(f) on a temporary file beside `path`, then rename it into place."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+        # mkstemp makes the file 0600; an output file gets the permissions any other
+        # file the user creates would get
+        os.fchmod(fd, 0o666 & ~_umask())
+        f = os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", encoding="utf-8", newline="")
+        with f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
@@ -68,5 +79,5 @@ def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndar
         f.write(",".join(cols) + "\n")
         np.savetxt(f, table, delimiter=",", fmt="%.9g")
 
-    _atomic_write(out_dir / "timeseries.csv", write_csv)
-    _atomic_write(out_dir / "metrics.json", lambda f: f.write(metrics_json(metrics) + "\n"))
+    atomic_write(out_dir / "timeseries.csv", write_csv)
+    atomic_write(out_dir / "metrics.json", lambda f: f.write(metrics_json(metrics) + "\n"))
