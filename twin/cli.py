@@ -45,22 +45,53 @@ def _progress(enabled: bool) -> Callable[[float], None] | None:
     return report
 
 
-def _run(source: str, overrides: Sequence[str], *, duration: float | None, progress: bool):
+def _scenario(source: str, overrides: Sequence[str], *, duration: float | None):
     from .scenario import load_scenario
-    from .sim import Simulation
 
     items = list(overrides)
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):
             raise ScenarioError(f"--duration must be > 0 s, got {duration:g}")
         items.append(f"duration_s={duration!r}")
-    scenario = load_scenario(source, items)
-    sim = Simulation(scenario)
+    return load_scenario(source, items)
+
+
+def _run(scenario, *, progress: bool, sinks=()):
+    from .sim import Simulation
+
+    sim = Simulation(scenario, sinks=sinks)
     cb = _progress(progress)
     result = sim.run(progress=cb)
     if cb is not None:
         cb(1.0)
     return sim, result
+
+
+def _rerun_targets(args: argparse.Namespace):
+    """The Rerun targets asked for, or None: then Rerun is not even imported."""
+    if not (args.rrd or args.spawn or args.connect is not None or args.serve):
+        return None
+    from pathlib import Path
+
+    from .rerun_log import RerunTargets
+
+    for name in ("grpc_port", "web_port"):
+        port = getattr(args, name)
+        if not 0 < port < 65536:
+            raise ScenarioError(f"--{name.replace('_', '-')} must be a TCP port (1-65535), got {port}")
+    return RerunTargets(rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
+                        serve=args.serve, bind=args.bind, grpc_port=args.grpc_port, web_port=args.web_port)
+
+
+def _serve_until_interrupted(url: str, sink) -> None:
+    print(f"  serving the recording at {url} ; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sink.release_viewers()
 
 
 def _fmt(v: Any, unit: str = "") -> str:
@@ -97,16 +128,45 @@ def _summary(m: dict[str, Any]) -> str:
 def cmd_sim(args: argparse.Namespace) -> int:
     from .outputs import metrics_json, prepare_out_dir, write_outputs
 
+    # every input is checked before the run, so a typo costs no simulated time
+    scenario = _scenario(args.scenario, args.set, duration=args.duration)
     out = prepare_out_dir(args.out) if args.out else None
-    sim, result = _run(args.scenario, args.set, duration=args.duration, progress=sys.stderr.isatty())
+    plot = None
+    if args.plot:
+        from .plot import check_png_path
+
+        plot = check_png_path(args.plot)
+    targets = _rerun_targets(args)
+    sink = None
+    if targets is not None:
+        from .rerun_log import RerunSink
+
+        sink = RerunSink(targets, recording_name=scenario.name, display_rate_hz=args.display_rate)
+    try:
+        sim, result = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
+    except BaseException:
+        if sink is not None:
+            sink.close(complete=False)  # what was logged stays, under the .partial.rrd name
+            sink.release_viewers()
+        raise
+    written = []
     if out is not None:
         write_outputs(out, result.metrics, result.log, sim.rows)
+        written += [out / "metrics.json", out / "timeseries.csv"]
+    if plot is not None:
+        from .plot import save_summary_png
+
+        written.append(save_summary_png(result.log, sim.rows, result.metrics, scenario, plot))
+    if sink is not None and sink.rrd_path is not None:
+        written.append(sink.rrd_path)
     if args.json:
         print(metrics_json(result.metrics))
     else:
         print(_summary(result.metrics))
-        if out is not None:
-            print(f"  wrote {out / 'metrics.json'} and {out / 'timeseries.csv'}")
+        if written:
+            print("  wrote " + ", ".join(str(w) for w in written))
+    if sink is not None and sink.serve_url is not None:
+        _serve_until_interrupted(sink.serve_url, sink)
     return 0
 
 
@@ -134,7 +194,8 @@ def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list
     wmax = hyp["max_wheel_speed_rad_s"]
     rows.append(("hypotrochoid: wheel speeds within the limit", "<= 9.9 rad/s", f"{wmax:.2f} rad/s", wmax <= 9.9))
     c01 = lis["converged_at_s"]["0.1"]
-    rows.append(("lissajous: on the path (within 10 cm) from", "< 20 s", _fmt(c01, " s"), c01 is not None and c01 <= 20))
+    rows.append(("lissajous: on the path (within 10 cm) from", "< 20 s", _fmt(c01, " s"),
+                 c01 is not None and c01 <= 20))
     block = next((d for d in lis["disturbances"] if d["kind"] == "wheel_block"), None)
     if block is not None:
         dev = block["peak_path_error_m"] - block["path_error_before_m"]
@@ -153,7 +214,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
     results = {}
     for name in ("hypotrochoid", "lissajous"):
         print(f"running {name} ...", file=sys.stderr)
-        sim, res = _run(name, [], duration=None, progress=sys.stderr.isatty())
+        sim, res = _run(_scenario(name, [], duration=None), progress=sys.stderr.isatty())
         results[name] = (sim, res)
         if out is not None:
             (out / name).mkdir(exist_ok=True)
@@ -182,6 +243,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print metrics.json to stdout")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. controller.K1=0.2 (repeatable)")
+    s.add_argument("--plot", metavar="FILE.png", help="write a summary figure (paths, errors, controls, wheels)")
+    r = s.add_argument_group("Rerun (any mix; none means Rerun is not loaded at all)")
+    r.add_argument("--rrd", metavar="FILE.rrd", help="save the recording; open it with `rerun FILE.rrd`")
+    r.add_argument("--spawn", action="store_true", help="start a local Rerun viewer and stream to it")
+    r.add_argument("--connect", nargs="?", const="", metavar="URL",
+                   help="stream to a running viewer (default rerun+http://127.0.0.1:9876/proxy; a port or host:port)")
+    r.add_argument("--serve", action="store_true",
+                   help="serve the web viewer and the recording until Ctrl-C (see --bind, --web-port)")
+    r.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="address --serve listens on (default 127.0.0.1: this machine only)")
+    r.add_argument("--grpc-port", type=int, default=9876, metavar="PORT", help="viewer gRPC port (default 9876)")
+    r.add_argument("--web-port", type=int, default=9090, metavar="PORT", help="--serve web page port (default 9090)")
+    r.add_argument("--display-rate", type=float, default=50.0, metavar="HZ",
+                   help="3D poses per second of sim time (default 50; time series keep the control rate)")
     s.set_defaults(func=cmd_sim)
     pp = sub.add_parser("paper", help="run the paper's two experiments and print paper versus twin")
     pp.add_argument("--out", metavar="DIR", help="write each run's files under DIR/<experiment>/")
@@ -198,7 +273,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"twin: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("twin: interrupted; no output files were written for the unfinished run", file=sys.stderr)
+        print("twin: interrupted; no output files were written for the unfinished run "
+              "(a Rerun recording stays as <name>.partial.rrd)", file=sys.stderr)
         return 130
 
 
