@@ -1,0 +1,118 @@
+"""A static summary figure of a run, laid out like the paper's Figure 6, as a PNG.
+
+    save_summary_png(result.log, rows, result.metrics, scenario, Path("runs/h.png"))
+
+Four panels: the paths in the plane (reference, true, odometry) on the 0.25 m grid of the
+paper's test surface; the lateral error X2 and the path error; v1 and Omega1 before and
+after saturation; commanded and measured wheel speeds. Matplotlib with the Agg backend
+(no screen needed), imported only when a figure is asked for. The file is written under
+a temporary name and renamed when whole.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import SinkError
+from .outputs import atomic_write
+
+#: figure size in inches and resolution: 1500 x 1000 pixels
+FIG_SIZE_IN = (15.0, 10.0)
+DPI = 100
+
+
+def check_png_path(path: Path) -> Path:
+    """Fail before a run, not after it, on a path the figure cannot be written to."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise SinkError(f"--plot: the file name must end in .png, got '{path}'")
+    if path.is_dir():
+        raise SinkError(f"--plot: '{path}' is a folder")
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise SinkError(f"--plot: the folder '{parent}' is not writable")
+    return path
+
+
+def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, Any], scenario, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    n = rows
+    c = {k: v[:n] for k, v in log.items()}
+    t = c["t"]
+    fig = Figure(figsize=FIG_SIZE_IN, dpi=DPI, layout="constrained")
+    gs = fig.add_gridspec(3, 2, width_ratios=[1.1, 1.4])
+    ax_xy = fig.add_subplot(gs[:, 0])
+    ax_err = fig.add_subplot(gs[0, 1])
+    ax_cmd = fig.add_subplot(gs[1, 1], sharex=ax_err)
+    ax_w = fig.add_subplot(gs[2, 1], sharex=ax_err)
+
+    ax_xy.plot(c["x_ref"], c["y_ref"], color="tab:green", lw=1.2, label="reference (virtual robot B)")
+    ax_xy.plot(c["x_odom"], c["y_odom"], color="tab:orange", lw=0.8, label="robot A, odometry")
+    ax_xy.plot(c["x"], c["y"], color="tab:blue", lw=0.9, ls=(0, (4, 3)), label="robot A, true")
+    ax_xy.plot(c["x"][:1], c["y"][:1], "ko", ms=4, label="start")
+    for d in scenario.disturbances:
+        k = min(int(np.searchsorted(t, d.start_s)), n - 1)
+        ax_xy.plot(c["x"][k], c["y"][k], "rx", ms=9, mew=2)
+        ax_xy.annotate(f"{d.kind} {d.start_s:g} s", (c["x"][k], c["y"][k]), textcoords="offset points",
+                       xytext=(6, 6), color="tab:red", fontsize=8)
+    ax_xy.set_aspect("equal", adjustable="datalim")
+    lo = np.floor(min(np.nanmin(c["x"]), np.nanmin(c["x_ref"])) / 0.25) * 0.25
+    hi = np.ceil(max(np.nanmax(c["x"]), np.nanmax(c["x_ref"])) / 0.25) * 0.25
+    ax_xy.set_xticks(np.arange(lo, hi + 1e-9, 0.25), minor=True)
+    lo = np.floor(min(np.nanmin(c["y"]), np.nanmin(c["y_ref"])) / 0.25) * 0.25
+    hi = np.ceil(max(np.nanmax(c["y"]), np.nanmax(c["y_ref"])) / 0.25) * 0.25
+    ax_xy.set_yticks(np.arange(lo, hi + 1e-9, 0.25), minor=True)
+    ax_xy.grid(True, which="minor", color="0.85", lw=0.6)
+    ax_xy.grid(True, which="major", color="0.7", lw=0.8)
+    ax_xy.set_xlabel("x (m)")
+    ax_xy.set_ylabel("y (m)")
+    ax_xy.set_title(f"{metrics['scenario']}: paths (grid 0.25 m)")
+    ax_xy.legend(loc="best", fontsize=8)
+
+    ax_err.plot(t, 1e3 * c["X2"], color="tab:red", lw=1.0, label="lateral error X2")
+    ax_err.plot(t, 1e3 * c["path_error"], color="0.4", lw=0.8, label="path error")
+    ax_err.axhline(0.0, color="k", lw=0.5)
+    ax_err.set_ylabel("mm")
+    final = metrics.get("lateral_error_final_m")
+    title = "tracking error" + (f" (final abs X2 {final * 1e3:.2f} mm)" if final is not None else "")
+    ax_err.set_title(title)
+    ax_err.legend(loc="upper right", fontsize=8)
+    span = np.nanmax(np.abs(1e3 * c["X2"][t >= t[-1] * 0.5])) if n > 1 else 1.0
+    ax_err.set_ylim(-max(3 * span, 5.0), max(3 * span, 5.0))  # the converged part, not the transient, sets the scale
+
+    # v1 and Omega1 differ tenfold in scale: one axis each, as the paper's two plots
+    ax_om = ax_cmd.twinx()
+    lines = ax_cmd.plot(t, c["v1_raw"], color="0.6", lw=0.8, label="v1 before saturation")
+    lines += ax_cmd.plot(t, c["v1"], color="tab:blue", lw=1.0, label="v1")
+    lines += ax_om.plot(t, c["omega1_raw"], color="0.8", lw=0.8, label="Omega1 before saturation")
+    lines += ax_om.plot(t, c["omega1"], color="tab:orange", lw=1.0, label="Omega1")
+    ax_cmd.set_ylabel("v1 (m/s)", color="tab:blue")
+    ax_om.set_ylabel("Omega1 (rad/s)", color="tab:orange")
+    ax_cmd.set_title("controller outputs")
+    ax_cmd.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8, ncol=2)
+
+    ax_w.plot(t, c["wL_cmd"], color="tab:blue", lw=0.8, ls="--", label="left, commanded")
+    ax_w.plot(t, c["wL_meas"], color="tab:blue", lw=1.0, label="left, measured")
+    ax_w.plot(t, c["wR_cmd"], color="tab:orange", lw=0.8, ls="--", label="right, commanded")
+    ax_w.plot(t, c["wR_meas"], color="tab:orange", lw=1.0, label="right, measured")
+    ax_w.set_ylabel("rad/s")
+    ax_w.set_xlabel("time (s)")
+    ax_w.set_title("wheel speeds")
+    ax_w.legend(loc="upper right", fontsize=8, ncol=2)
+    for ax in (ax_err, ax_cmd, ax_w):
+        ax.grid(True, color="0.9")
+        for d in scenario.disturbances:
+            ax.axvspan(d.start_s, d.end_s, color="tab:red", alpha=0.15, lw=0)
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=DPI), binary=True)
+    return path
