@@ -32,10 +32,11 @@ from controllers._ops import wrap_angle
 from controllers.lyapunov import LyapunovParams
 from controllers.tracking import TrackingParams, TrackingState, tracking_step
 
-from .errors import ScenarioError, SimulationDiverged
+from .errors import ScenarioError
 from .firmware import Firmware, FirmwareConfig
 from .metrics import compute_metrics
 from .model import Robot, load_robot
+from .plant import Plant, divides
 from .scenario import Scenario
 
 #: the timeseries, one row per control period (units in docs: README "Outputs")
@@ -62,12 +63,6 @@ class Result:
     wall_time_s: float
 
 
-def _divides(big: float, small: float) -> int | None:
-    n = big / small
-    r = round(n)
-    return r if r >= 1 and abs(n - r) < 1e-6 * max(1.0, n) else None
-
-
 class Simulation:
     """One robot, one scenario. `run()` once; build a new one to run again."""
 
@@ -79,24 +74,6 @@ class Simulation:
         dt = float(self.model.opt.timestep)
         fw_rate = sc.firmware_rate_hz or num["firmware_rate_hz"]
         ctl_rate = sc.control_rate_hz or num["control_rate_hz"]
-        n_phys = _divides(1.0 / fw_rate, dt)
-        if n_phys is None:
-            raise ScenarioError(
-                f"the firmware period must be a whole number of physics steps, got {1e3 / fw_rate:g} ms "
-                f"for a {dt * 1e3:g} ms step"
-            )
-        n_fw = _divides(fw_rate, ctl_rate)
-        if n_fw is None:
-            raise ScenarioError(
-                f"the control period must be a whole number of firmware periods, got {1e3 / ctl_rate:g} ms "
-                f"for a {1e3 / fw_rate:g} ms firmware period"
-            )
-        self.timestep_s = dt
-        self.firmware_rate_hz = fw_rate
-        self.control_rate_hz = ctl_rate
-        self.n_phys_per_tick = n_phys
-        self.n_ticks_per_control = n_fw
-        self.n_control = int(round(sc.duration_s * ctl_rate))
         self.supply_v = num["supply_voltage_v"]
         cfg = FirmwareConfig(
             encoder_cpr=self.robot.encoder_cpr,
@@ -106,30 +83,27 @@ class Simulation:
             **{k: v for k, v in (("kp", sc.kp), ("ki", sc.ki), ("kd", sc.kd)) if v is not None},
         )
         self.firmware = Firmware(cfg)
-        try:
-            law = LyapunovParams(K1=sc.K1, K2=sc.K2, v1_max_m_s=num["v1_max_m_s"],
-                                 omega1_max_rad_s=num["omega1_max_rad_s"], steering_hold=sc.steering_hold)
-        except ValueError as e:
-            raise ScenarioError(str(e)) from None
-        self.tracking = TrackingParams(
-            wheel_radius_m=self.robot.wheel_radius_m,
-            track_m=self.robot.track_m,
-            wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"],
-            law=law,
-        )
+        self.plant = Plant(self.robot, self.firmware, disturbances=sc.disturbances, seed=sc.seed)
+        n_fw = divides(fw_rate, ctl_rate)
+        if n_fw is None:
+            raise ScenarioError(
+                f"the control period must be a whole number of firmware periods, got {1e3 / ctl_rate:g} ms "
+                f"for a {1e3 / fw_rate:g} ms firmware period"
+            )
+        self.timestep_s = dt
+        self.firmware_rate_hz = fw_rate
+        self.control_rate_hz = ctl_rate
+        self.n_phys_per_tick = self.plant.n_phys_per_tick
+        self.n_ticks_per_control = n_fw
+        self.n_control = round(sc.duration_s * ctl_rate)
+        self.tracking = tracking_params(self.robot, sc)
         self.sinks = list(sinks)
-        r = self.robot
-        self.wheel_dof = (r.left.dof, r.right.dof)
-        self.wheel_qpos = (r.left.qpos, r.right.qpos)
-        self.wheel_geom = (r.left.geom, r.right.geom)
-        self.chassis_body = r.chassis_body
-        self.base_frictionloss = tuple(float(self.model.dof_frictionloss[d]) for d in self.wheel_dof)
-        self.base_friction = tuple(float(self.model.geom_friction[g, 0]) for g in self.wheel_geom)
-        # what disturbances change; the loop reads these every tick
-        self.voltage_factor = [1.0, 1.0]
-        self.open_circuit = [False, False]
-        self.encoder_noise_std = [0.0, 0.0]
-        self.rng = np.random.default_rng(sc.seed)
+        pl = self.plant
+        # the disturbance state lives on the plant; these are the same objects
+        self.wheel_dof, self.wheel_geom, self.chassis_body = pl.wheel_dof, pl.wheel_geom, pl.chassis_body
+        self.base_frictionloss, self.base_friction = pl.base_frictionloss, pl.base_friction
+        self.voltage_factor, self.open_circuit = pl.voltage_factor, pl.open_circuit
+        self.encoder_noise_std = pl.encoder_noise_std
         n = self.n_control + 1
         # one row per control period; the log's columns are views into it, so a row is
         # written with one assignment
@@ -156,39 +130,27 @@ class Simulation:
             mujoco.set_mju_user_warning(previous_handler)
 
     def _run(self, progress: Callable[[float], None] | None, warnings: list[str]) -> Result:
-        sc, m, d, fw, r = self.scenario, self.model, self.data, self.firmware, self.robot
+        sc, fw, pl = self.scenario, self.firmware, self.plant
         wall0 = time.perf_counter()
-        r.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        cpr = r.encoder_cpr
-        counts_per_rad = cpr / (2.0 * math.pi)
-        rad_per_count = 1.0 / counts_per_rad
-        ql, qr = self.wheel_qpos
-        dl, dr = self.wheel_dof
-        al, ar = r.left.actuator, r.right.actuator
-        gear_k = (float(r.gear[0] * r.motor_constant[0]), float(r.gear[1] * r.motor_constant[1]))
-        kmot = (float(r.motor_constant[0]), float(r.motor_constant[1]))
-        q0 = r.chassis_qpos
+        pl.warnings = warnings
+        pl.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+        rad_per_count = 2.0 * math.pi / self.robot.encoder_cpr
         traj = sc.trajectory
         tp = self.tracking
         truth = sc.pose_source == "truth"
         dt_tick = 1.0 / self.firmware_rate_hz
-        n_phys = self.n_phys_per_tick
-        supply = self.supply_v
-        vf, oc, noise = self.voltage_factor, self.open_circuit, self.encoder_noise_std
-        warn_bad = d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
-        pending = sorted(sc.disturbances, key=lambda x: x.start_s)
-        active: list = []
-
-        def read_counts(i: int, qadr: int) -> int:
-            c = math.floor(d.qpos[qadr] * counts_per_rad)
-            s = noise[i]
-            return c + int(round(self.rng.normal(0.0, s))) if s > 0.0 else c
-
+        n_ticks = self.n_ticks_per_control
+        tick = pl.tick
+        # the per-period reads, inlined: the loop runs 15 000 times a 150 s run
+        d = self.data
+        qpos, qvel, ctrl, force = d.qpos, d.qvel, d.ctrl, d.actuator_force
+        dl, dr = pl.wheel_dof
+        al, ar = self.robot.left.actuator, self.robot.right.actuator
+        kl, kr = float(self.robot.motor_constant[0]), float(self.robot.motor_constant[1])
+        q0 = self.robot.chassis_qpos
+        theta_true = yaw_prev = sc.theta0_rad
         state = TrackingState(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        counts_prev = (read_counts(0, ql), read_counts(1, qr))
-        fw.tick(counts_prev[0], counts_prev[1], now_s=0.0)
-        theta_true = sc.theta0_rad
-        yaw_prev = sc.theta0_rad
+        counts_prev = fw.counts
         for s in self.sinks:
             s.on_start(self)
         table = self.table
@@ -200,27 +162,24 @@ class Simulation:
             dlr = (cl - counts_prev[0]) * rad_per_count
             drr = (cr - counts_prev[1]) * rad_per_count
             counts_prev = (cl, cr)
-            qw, qz = d.qpos[q0 + 3], d.qpos[q0 + 6]
-            qx, qy = d.qpos[q0 + 4], d.qpos[q0 + 5]
+            qw, qx, qy, qz = qpos[q0 + 3], qpos[q0 + 4], qpos[q0 + 5], qpos[q0 + 6]
             yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
             theta_true += wrap_angle(yaw - yaw_prev)
             yaw_prev = yaw
-            xt, yt = float(d.qpos[q0]), float(d.qpos[q0 + 1])
+            xt, yt = float(qpos[q0]), float(qpos[q0 + 1])
             ref = traj.sample(t, unwrap=False)
             sp, state = tracking_step(ref, dlr, drr, state, tp, pose_override=(xt, yt, theta_true) if truth else None)
             fw.command(sp.w_left, sp.w_right, now_s=t)
             law = sp.law
             # -- record this instant
-            row = (
+            table[k] = (
                 t, ref.x, ref.y, ref.theta, xt, yt, theta_true, state.x, state.y, state.theta,
                 math.nan, math.nan, math.nan, math.nan, math.nan, law.X1, law.X2, law.X3, law.V, law.Vdot,
                 law.v1_raw, law.omega1_raw, law.v1, law.omega1, float(law.held), sp.wheel_scale,
                 sp.w_left, sp.w_right, fw.measured_rad_s[0], fw.measured_rad_s[1],
-                float(d.qvel[dl]), float(d.qvel[dr]), fw.duty[0], fw.duty[1],
-                float(d.ctrl[al]), float(d.ctrl[ar]),
-                float(d.actuator_force[al]) / kmot[0], float(d.actuator_force[ar]) / kmot[1],
+                float(qvel[dl]), float(qvel[dr]), fw.duty[0], fw.duty[1], float(ctrl[al]), float(ctrl[ar]),
+                float(force[al]) / kl, float(force[ar]) / kr,
             )
-            table[k] = row
             self.rows = k + 1
             for s in self.sinks:
                 s.on_step(self, k)
@@ -229,31 +188,23 @@ class Simulation:
             if k == self.n_control:
                 break
             # -- the robot: firmware ticks and physics until the next control instant
-            for j in range(self.n_ticks_per_control):
-                tt = t + j * dt_tick
-                while pending and pending[0].start_s <= tt + 1e-9:
-                    dist = pending.pop(0)
-                    dist.start(self)
-                    active.append(dist)
-                if active:
-                    for dist in list(active):
-                        if tt >= dist.end_s - 1e-9:
-                            dist.stop(self)
-                            active.remove(dist)
-                        else:
-                            dist.during(self, tt)
-                duty_l, duty_r = fw.tick(read_counts(0, ql), read_counts(1, qr), now_s=tt)
-                d.ctrl[al] = gear_k[0] * d.qvel[dl] if oc[0] else duty_l * supply * vf[0]
-                d.ctrl[ar] = gear_k[1] * d.qvel[dr] if oc[1] else duty_r * supply * vf[1]
-                mujoco.mj_step(m, d, nstep=n_phys)
-                if warn_bad.number > 0:
-                    # MuJoCo has already reset the state; the tick's time is the news
-                    text = warnings[-1].strip().rstrip(".") if warnings else "bad accelerations"
-                    raise SimulationDiverged(tt + dt_tick, f"MuJoCo: {text}; check the timestep, gains and forces")
-        for dist in active:
-            dist.stop(self)
+            for j in range(n_ticks):
+                tick(t + j * dt_tick)
+        pl.stop_disturbances()
         metrics = compute_metrics(self, wall_time_s=time.perf_counter() - wall0)
         result = Result(sc, self.log, metrics, metrics["wall_time_s"])
         for s in self.sinks:
             s.on_finish(self, result)
         return result
+
+
+def tracking_params(robot: Robot, sc: Scenario) -> TrackingParams:
+    """The PC side's parameters for a robot and a scenario (shared by sim and HIL)."""
+    num = robot.numerics
+    try:
+        law = LyapunovParams(K1=sc.K1, K2=sc.K2, v1_max_m_s=num["v1_max_m_s"],
+                             omega1_max_rad_s=num["omega1_max_rad_s"], steering_hold=sc.steering_hold)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    return TrackingParams(wheel_radius_m=robot.wheel_radius_m, track_m=robot.track_m,
+                          wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"], law=law)
