@@ -82,14 +82,15 @@ def _csv_column(path: Path, name: str) -> np.ndarray:
 
 
 def test_every_documented_entity_path_is_in_the_recording(recorded):
-    from twin.rerun_log import HOLD_SERIES, SERIES, entity_paths, series_path
+    from twin.rerun_log import HIL_ONLY, HOLD_SERIES, SERIES, SHADOW_SERIES, entity_paths, series_path
 
     ents = recorded["entities"]
-    hold = series_path(HOLD_SERIES[0], HOLD_SERIES[1])
-    groups = {g for g, leaf, *_ in SERIES if leaf} | {"world", "robot", "disturbance_markers"}
+    # the hold series only with the steering hold on, the shadow's only in HIL; groups hold no data
+    absent = {series_path(g, leaf) for g, leaf, *_ in (HOLD_SERIES, *SHADOW_SERIES)}
+    groups = {g for g, leaf, *_ in SERIES if leaf} | {"world", "robot", "disturbance_markers", *HIL_ONLY}
     for name, path in entity_paths().items():
-        if path == hold or name in groups:
-            continue  # the hold series only with the steering hold on; groups hold no data
+        if path in absent or name in groups:
+            continue
         assert "/" + path in ents, f"{name}: /{path} missing"
     assert any(p.startswith("/world/disturbances/") for p in ents), "no disturbance marker"
     # the robot's geometry comes from the compiled MJCF, one entity per visual geom
@@ -100,7 +101,7 @@ def test_every_documented_entity_path_is_in_the_recording(recorded):
     for name, path in entity_paths().items():
         if not name.startswith("series:"):
             assert any(f"`{path}`" in r for r in rows), f"{path} is not in the README's table"
-    for group, leaf, *_ in (*SERIES, HOLD_SERIES):
+    for group, leaf, *_ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES):
         base = series_path(group, "")
         row = next((r for r in rows if r.startswith(f"| `{base}`") or f", `{base}`" in r), None)
         assert row is not None, f"{base} has no row in the README's table"

@@ -15,6 +15,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from .errors import ScenarioError, TwinError
@@ -45,7 +46,7 @@ def _progress(enabled: bool) -> Callable[[float], None] | None:
     return report
 
 
-def _scenario(source: str, overrides: Sequence[str], *, duration: float | None):
+def run_scenario(source: str, overrides: Sequence[str], *, duration: float | None):
     from .scenario import load_scenario
 
     items = list(overrides)
@@ -125,48 +126,76 @@ def _summary(m: dict[str, Any]) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
-    from .outputs import metrics_json, prepare_out_dir, write_outputs
+@dataclass
+class RunOutputs:
+    """What a run writes and where it logs, checked before the run starts."""
 
-    # every input is checked before the run, so a typo costs no simulated time
-    scenario = _scenario(args.scenario, args.set, duration=args.duration)
-    out = prepare_out_dir(args.out) if args.out else None
-    plot = None
+    out: Any = None
+    plot: Any = None
+    sink: Any = None
+
+    def abort(self) -> None:
+        if self.sink is not None:
+            self.sink.close(complete=False)  # what was logged stays, under the .partial.rrd name
+            self.sink.release_viewers()
+
+
+def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs:
+    """--out, --plot and the Rerun sinks of `add_output_args`, opened (or refused) now, so a
+    typo costs no run time."""
+    from .outputs import prepare_out_dir
+
+    o = RunOutputs()
+    o.out = prepare_out_dir(args.out) if args.out else None
     if args.plot:
         from .plot import check_png_path
 
-        plot = check_png_path(args.plot)
+        o.plot = check_png_path(args.plot)
     targets = _rerun_targets(args)
-    sink = None
     if targets is not None:
         from .rerun_log import RerunSink
 
-        sink = RerunSink(targets, recording_name=scenario.name, display_rate_hz=args.display_rate)
-    try:
-        sim, result = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
-    except BaseException:
-        if sink is not None:
-            sink.close(complete=False)  # what was logged stays, under the .partial.rrd name
-            sink.release_viewers()
-        raise
+        o.sink = RerunSink(targets, recording_name=recording_name, display_rate_hz=args.display_rate)
+    return o
+
+
+def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, scenario,
+                   extra_lines: Sequence[str] = ()) -> None:
+    """Write the run's files, print its summary or JSON, and serve if asked."""
+    from .outputs import metrics_json, write_outputs
+
     written = []
-    if out is not None:
-        write_outputs(out, result.metrics, result.log, sim.rows)
-        written += [out / "metrics.json", out / "timeseries.csv"]
-    if plot is not None:
+    if o.out is not None:
+        write_outputs(o.out, result.metrics, result.log, rows)
+        written += [o.out / "metrics.json", o.out / "timeseries.csv"]
+    if o.plot is not None:
         from .plot import save_summary_png
 
-        written.append(save_summary_png(result.log, sim.rows, result.metrics, scenario, plot))
-    if sink is not None and sink.rrd_path is not None:
-        written.append(sink.rrd_path)
+        written.append(save_summary_png(result.log, rows, result.metrics, scenario, o.plot))
+    if o.sink is not None and o.sink.rrd_path is not None:
+        written.append(o.sink.rrd_path)
     if args.json:
         print(metrics_json(result.metrics))
     else:
         print(_summary(result.metrics))
+        for line in extra_lines:
+            print(f"  {line}")
         if written:
             print("  wrote " + ", ".join(str(w) for w in written))
-    if sink is not None and sink.serve_url is not None:
-        _serve_until_interrupted(sink.serve_url, sink)
+    if o.sink is not None and o.sink.serve_url is not None:
+        _serve_until_interrupted(o.sink.serve_url, o.sink)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    # every input is checked before the run, so a typo costs no simulated time
+    scenario = run_scenario(args.scenario, args.set, duration=args.duration)
+    o = prepare_outputs(args, scenario.name)
+    try:
+        sim, result = _run(scenario, progress=sys.stderr.isatty(), sinks=[o.sink] if o.sink else [])
+    except BaseException:
+        o.abort()
+        raise
+    finish_outputs(args, o, result, sim.rows, scenario)
     return 0
 
 
@@ -214,7 +243,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
     results = {}
     for name in ("hypotrochoid", "lissajous"):
         print(f"running {name} ...", file=sys.stderr)
-        sim, res = _run(_scenario(name, [], duration=None), progress=sys.stderr.isatty())
+        sim, res = _run(run_scenario(name, [], duration=None), progress=sys.stderr.isatty())
         results[name] = (sim, res)
         if out is not None:
             (out / name).mkdir(exist_ok=True)
@@ -232,17 +261,10 @@ def cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="twin", description="Digital twin of a two-wheeled robot under a Lyapunov tracking law.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    s = sub.add_parser("sim", help="run one scenario headless and print its metrics")
-    s.add_argument("scenario", nargs="?", default="hypotrochoid",
-                   help="a built-in scenario (lissajous, hypotrochoid, circle, figure_eight, line) or a .toml file")
-    s.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
+def add_output_args(s: argparse.ArgumentParser) -> None:
+    """--out, --json, --plot and the Rerun sinks, shared by sim, hil and replay."""
     s.add_argument("--out", metavar="DIR", help="write metrics.json and timeseries.csv here")
     s.add_argument("--json", action="store_true", help="print metrics.json to stdout")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. controller.K1=0.2 (repeatable)")
     s.add_argument("--plot", metavar="FILE.png", help="write a summary figure (paths, errors, controls, wheels)")
     r = s.add_argument_group("Rerun (any mix; none means Rerun is not loaded at all)")
     r.add_argument("--rrd", metavar="FILE.rrd", help="save the recording; open it with `rerun FILE.rrd`")
@@ -257,10 +279,27 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--web-port", type=int, default=9090, metavar="PORT", help="--serve web page port (default 9090)")
     r.add_argument("--display-rate", type=float, default=50.0, metavar="HZ",
                    help="3D poses per second of sim time (default 50; time series keep the control rate)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="twin", description="Digital twin of a two-wheeled robot under a Lyapunov tracking law.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    s = sub.add_parser("sim", help="run one scenario headless and print its metrics")
+    s.add_argument("scenario", nargs="?", default="hypotrochoid",
+                   help="a built-in scenario (lissajous, hypotrochoid, circle, figure_eight, line) or a .toml file")
+    s.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. controller.K1=0.2 (repeatable)")
+    add_output_args(s)
     s.set_defaults(func=cmd_sim)
     pp = sub.add_parser("paper", help="run the paper's two experiments and print paper versus twin")
     pp.add_argument("--out", metavar="DIR", help="write each run's files under DIR/<experiment>/")
     pp.set_defaults(func=cmd_paper)
+    # the HIL commands (emulate, hil, replay) live in the hil package, which builds on
+    # twin; loading them here is the CLI's one reach into it
+    from hil.cli import register
+
+    register(sub)
     return p
 
 
@@ -271,7 +310,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except TwinError as e:
         print(f"twin: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)
     except KeyboardInterrupt:
         print("twin: interrupted; no output files were written for the unfinished run "
               "(a Rerun recording stays as <name>.partial.rrd)", file=sys.stderr)

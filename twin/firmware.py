@@ -84,17 +84,19 @@ class Firmware:
         self.config = replace(self.config, kp=kp, ki=ki, kd=kd)
         self._pid = self.config.pid
 
-    def command(self, w_left: float, w_right: float, *, now_s: float, arm: bool = True) -> None:
-        """A valid setpoint from the host: feeds the watchdog and (re-)arms if asked."""
+    def command(self, w_left: float, w_right: float, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
+        """A valid setpoint from the host: feeds the watchdog. `arm` arms a disarmed
+        robot (and clears a watchdog trip); without it a disarmed robot stays disarmed,
+        which is the latch. `enable=False` stops and disarms."""
         self.setpoint_rad_s[0] = w_left
         self.setpoint_rad_s[1] = w_right
         self._last_command_s = now_s
-        if arm and not self.armed:
+        if not enable:
+            self._disarm()
+        elif arm and not self.armed:
             self.armed = True
             self.watchdog_tripped = False
             self._state = [PIDState(), PIDState()]
-        elif not arm:
-            self._disarm()
 
     def _disarm(self) -> None:
         self.armed = False

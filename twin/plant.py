@@ -135,6 +135,11 @@ class Plant:
         self._next_start_s = pending[0].start_s if pending else math.inf
         self._noisy = bool(self.encoder_noise_std[0] or self.encoder_noise_std[1])
 
+    def schedule(self, disturbances: Sequence) -> None:
+        """Add disturbances to those pending (times on this plant's clock)."""
+        self._pending = sorted([*self._pending, *disturbances], key=lambda x: x.start_s)
+        self._next_start_s = self._pending[0].start_s if self._pending else math.inf
+
     def stop_disturbances(self) -> None:
         for dist in self.active:
             dist.stop(self)

@@ -88,9 +88,15 @@ class EntityPaths:
     voltage: str = "plots/motors/voltage"
     current: str = "plots/motors/current"
     events: str = "events/disturbances"
+    # HIL only: the shadow twin's prediction and its difference from the robot
+    shadow_trail: str = "world/shadow/trail"
+    divergence: str = "plots/divergence"
+    link_events: str = "events/link"
 
 
 PATHS = EntityPaths()
+#: EntityPaths fields only a HIL recording has
+HIL_ONLY = ("shadow_trail", "divergence", "link_events")
 
 # (group path attribute, leaf, log column, legend, colour): one scalar entity each
 _BLUE, _ORANGE, _GREEN, _RED, _GREY = (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (127, 127, 127)
@@ -124,6 +130,13 @@ SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
     ("current", "right", "current_R", "right current", _ORANGE),
 )
 HOLD_SERIES = ("hold", "", "held", "Omega1 held (paper's steering hold)", _RED)
+SHADOW_SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
+    ("wheel_left", "shadow", "wL_shadow", "left, shadow twin", _GREEN),
+    ("wheel_right", "shadow", "wR_shadow", "right, shadow twin", _GREEN),
+    ("divergence", "position", "div_pos", "shadow minus robot: position (m)", _RED),
+    ("divergence", "wheel_left", "div_wL", "shadow minus robot: left wheel (rad/s)", _BLUE),
+    ("divergence", "wheel_right", "div_wR", "shadow minus robot: right wheel (rad/s)", _ORANGE),
+)
 
 
 def series_path(group: str, leaf: str, paths: EntityPaths = PATHS) -> str:
@@ -134,7 +147,7 @@ def series_path(group: str, leaf: str, paths: EntityPaths = PATHS) -> str:
 def entity_paths(paths: EntityPaths = PATHS) -> dict[str, str]:
     """Name -> entity path for every entity of the recording (scalar series expanded)."""
     out = {f.name: getattr(paths, f.name) for f in fields(paths)}
-    for group, leaf, col, _, _ in (*SERIES, HOLD_SERIES):
+    for group, leaf, col, _, _ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES):
         out[f"series:{col}"] = series_path(group, leaf, paths)
     return out
 
@@ -253,14 +266,15 @@ def _history(timeline: str = TIMELINE) -> rrb.VisibleTimeRanges:
                                  end=rrb.TimeRangeBoundary.cursor_relative())
 
 
-def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False) -> rrb.Blueprint:
+def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, shadow: bool = False,
+                    timeline: str = TIMELINE) -> rrb.Blueprint:
     """The 3D twin on the left; the paper's panels on the right (Fig. 6 top to bottom:
     pose against the virtual robot, v1 and Omega1, X1..X3 and rho, V and dV/dt; Fig. 3:
     the wheels), then the motors and the event log."""
     scene = rrb.Spatial3DView(
         origin=paths.world, name="twin (3D)",
-        overrides={paths.trail_true: _history(), paths.trail_odometry: _history(),
-                   paths.disturbance_markers: _history()},
+        overrides={paths.trail_true: _history(timeline), paths.trail_odometry: _history(timeline),
+                   paths.disturbance_markers: _history(timeline), paths.shadow_trail: _history(timeline)},
     )
 
     def ts(path: str, name: str) -> rrb.TimeSeriesView:
@@ -287,11 +301,18 @@ def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False) 
         ts(paths.duty, "duty (-1..1)"), ts(paths.voltage, "voltage (V)"), ts(paths.current, "current (A)"),
         name="motors",
     )
-    right = rrb.Vertical(
-        rrb.Tabs(figure6, figure3, motors),
-        rrb.TextLogView(origin=paths.events, name="disturbances"),
-        row_shares=[5, 1],
-    )
+    tabs = [figure6, figure3, motors]
+    if shadow:
+        tabs.append(rrb.Vertical(
+            ts(paths.divergence, "shadow twin minus robot"),
+            ts(paths.wheel_left, "left wheel: commanded, measured, shadow"),
+            ts(paths.wheel_right, "right wheel: commanded, measured, shadow"),
+            name="shadow twin",
+        ))
+    logs = [rrb.TextLogView(origin=paths.events, name="disturbances")]
+    if shadow:
+        logs.append(rrb.TextLogView(origin=paths.link_events, name="link"))
+    right = rrb.Vertical(rrb.Tabs(*tabs), rrb.Horizontal(*logs), row_shares=[5, 1])
     return rrb.Blueprint(rrb.Horizontal(scene, right, column_shares=[2, 3]), collapse_panels=True)
 
 
@@ -394,7 +415,10 @@ class RerunSink:
         rec, p, sc = self.rec, self.paths, sim.scenario
         self._sim = sim
         self._steering_hold = sc.steering_hold
-        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold))
+        self._shadow = "wL_shadow" in sim.log and getattr(sim, "shadow", None) is not None
+        #: (timeline, log column, "duration" | "timestamp"): time axes beside sim_time
+        self._timelines = tuple(getattr(sim, "timelines", ()))
+        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow))
         rec.log(p.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for group, leaf, _, name, color in self._series():
             rec.log(series_path(group, leaf, p), rr.SeriesLines(names=name, colors=[color]), static=True)
@@ -407,7 +431,11 @@ class RerunSink:
         rec.set_time(TIMELINE, duration=0.0)
         self.mjcf = rerun_loader_mjcf.MJCFLogger(sim.model, entity_path_prefix=p.robot)
         self.mjcf.log_model(recording=rec)
-        self._recorder = rerun_loader_mjcf.MJCFRecorder(self.mjcf, timeline_name=TIMELINE, recording=rec)
+        m = sim.model
+        # body poses batched like rerun_loader_mjcf.MJCFRecorder does, but on every timeline
+        self._body_paths = [self.mjcf.paths.body_path(m.body(b).name or f"body_{b}") for b in range(m.nbody)]
+        self._xpos: list[np.ndarray] = []
+        self._xquat: list[np.ndarray] = []
         # display frames: every `decim`-th control row
         self.decim = max(1, round(sim.control_rate_hz / self.display_rate_hz))
         self._data = sim.data
@@ -420,13 +448,20 @@ class RerunSink:
         self._next_flush = time.perf_counter() + self.flush_interval_s
 
     def _series(self):
-        return SERIES + ((HOLD_SERIES,) if self._steering_hold else ())
+        return SERIES + ((HOLD_SERIES,) if self._steering_hold else ()) + (SHADOW_SERIES if self._shadow else ())
+
+    def _index(self, log: dict[str, np.ndarray], rows) -> list:
+        index = [rr.TimeColumn(TIMELINE, duration=log["t"][rows])]
+        for name, col, kind in self._timelines:
+            index.append(rr.TimeColumn(name, **{kind: log[col][rows]}))
+        return index
 
     def on_step(self, sim: Simulation, k: int) -> None:
         if k % self.decim == 0:
             # xpos and xquat are from the start of the last physics step: 1 ms behind the
             # logged pose, 0.1 mm at the paper's speeds, and free (no extra mj_kinematics)
-            self._recorder.record(self._data, duration=k / sim.control_rate_hz)
+            self._xpos.append(self._data.xpos.copy())
+            self._xquat.append(self._data.xquat.copy())
             self._frame_rows.append(k)
         if time.perf_counter() >= self._next_flush:
             self.flush(sim)
@@ -448,7 +483,7 @@ class RerunSink:
         xy = np.column_stack([log["x"][lo:hi], log["y"][lo:hi]])
         log["path_error"][lo:hi] = path_error(xy, self._poly, tree=self._tree)
         t = log["t"][lo:hi]
-        index = [rr.TimeColumn(TIMELINE, duration=t)]
+        index = self._index(log, slice(lo, hi))
         for group, leaf, col, _, _ in self._series():
             rec.send_columns(series_path(group, leaf, p), indexes=index,
                              columns=rr.Scalars.columns(scalars=log[col][lo:hi]))
@@ -460,9 +495,15 @@ class RerunSink:
         rows = np.asarray(self._frame_rows[self._frames_sent:], dtype=int)
         if len(rows) == 0:
             return
-        self._recorder.flush()
         rec, p, log = self.rec, self.paths, sim.log
-        index = [rr.TimeColumn(TIMELINE, duration=log["t"][rows])]
+        index = self._index(log, rows)
+        xpos, xquat = np.array(self._xpos), np.array(self._xquat)
+        self._xpos.clear()
+        self._xquat.clear()
+        for b, path in enumerate(self._body_paths):
+            q = xquat[:, b]
+            rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
+                translation=xpos[:, b], quaternion=np.column_stack([q[:, 1], q[:, 2], q[:, 3], q[:, 0]])))
         z = np.full(len(rows), 0.004)
         a = np.column_stack([log["x"][rows], log["y"][rows], z])
         b = np.column_stack([log["x_ref"][rows], log["y_ref"][rows], z])
@@ -483,6 +524,10 @@ class RerunSink:
                          columns=rr.Points3D.columns(positions=a, colors=colour(_BLUE), radii=np.full(n, 0.004)))
         rec.send_columns(p.trail_odometry, indexes=index,
                          columns=rr.Points3D.columns(positions=odo, colors=colour(_ORANGE), radii=np.full(n, 0.003)))
+        if self._shadow:
+            sh = np.column_stack([log["x_shadow"][rows], log["y_shadow"][rows], z])
+            rec.send_columns(p.shadow_trail, indexes=index,
+                             columns=rr.Points3D.columns(positions=sh, colors=colour(_GREEN), radii=np.full(n, 0.003)))
         self._frames_sent = len(self._frame_rows)
 
     def _log_events(self, sim: Simulation, t_lo: float, t_hi: float) -> None:
@@ -491,7 +536,7 @@ class RerunSink:
         while self._pending and self._pending[0].start_s <= t_hi + eps:
             d = self._pending.pop(0)
             k = min(round(d.start_s * sim.control_rate_hz), sim.rows - 1)
-            rec.set_time(TIMELINE, duration=d.start_s)
+            self._set_time(log, k, d.start_s)
             rec.log(p.events, rr.TextLog(f"start: {d.describe()}", level=rr.TextLogLevel.WARN))
             rec.log(f"{p.disturbance_markers}/{self._n_markers}_{d.kind}",
                     rr.Points3D([[log["x"][k], log["y"][k], 0.03]], radii=[0.02], colors=[_RED],
@@ -500,9 +545,26 @@ class RerunSink:
             self._n_markers += 1
         for d in list(self._open_dist):
             if d.end_s <= t_hi + eps:
-                rec.set_time(TIMELINE, duration=d.end_s)
+                self._set_time(log, min(round(d.end_s * sim.control_rate_hz), sim.rows - 1), d.end_s)
                 rec.log(p.events, rr.TextLog(f"end: {d.describe()}", level=rr.TextLogLevel.INFO))
                 self._open_dist.remove(d)
+
+    def _set_time(self, log: dict[str, np.ndarray], k: int, t: float) -> None:
+        self.rec.set_time(TIMELINE, duration=t)
+        for name, col, kind in self._timelines:
+            self.rec.set_time(name, **{kind: float(log[col][k])})
+
+    def log_event(self, t: float, text: str, *, level: str = "WARN") -> None:
+        """A link event (HIL: a gap, a reconnect, a watchdog trip) at time t."""
+        sim = self._sim
+        if sim is None:
+            return
+        k = max(0, min(sim.rows - 1, round(t * sim.control_rate_hz)))
+        if sim.rows:
+            self._set_time(sim.log, k, t)
+        else:
+            self.rec.set_time(TIMELINE, duration=t)
+        self.rec.log(self.paths.link_events, rr.TextLog(text, level=getattr(rr.TextLogLevel, level)))
 
     def _log_floor(self, sim: Simulation) -> None:
         """The 0.25 m grid as lines over the floor geom, clipped to the floor's size."""

@@ -1,0 +1,272 @@
+"""The HIL commands of `twin`: `emulate`, `hil`, `replay` (see the README, "Hardware in the loop").
+
+    twin emulate hypotrochoid --speed 5           # prints "PORT /dev/pts/N", then serves it
+    twin hil hypotrochoid --speed 5 --record s.twinsession --rrd h.rrd
+    twin hil lissajous --port /dev/ttyUSB0 --gains 0.0127,0.1573,0
+    twin replay s.twinsession --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario
+from twin.errors import ScenarioError, TwinError
+
+
+def _fraction(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got '{text}'") from None
+        if not 0.0 <= v <= 1.0:
+            raise argparse.ArgumentTypeError(f"{name} must be a fraction in [0, 1], got {v:g}")
+        return v
+
+    return parse
+
+
+def _positive(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got '{text}'") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
+        return v
+
+    return parse
+
+
+def _gains(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(math.isfinite(v) and v >= 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"--gains must be kp,ki,kd (three numbers >= 0), got '{text}'")
+    return vals  # type: ignore[return-value]
+
+
+EMULATOR_FAULTS = ("drop", "corrupt", "latency_ms", "silent_at", "close_at")
+
+
+def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
+    g = p.add_argument_group("the emulated robot" + (" (when --port is not given)" if for_host else ""))
+    g.add_argument("--speed", type=_positive("--speed"), default=1.0, metavar="N",
+                   help="robot time runs N times the wall clock (default 1)")
+    g.add_argument("--telemetry-rate", type=_positive("--telemetry-rate"), metavar="HZ",
+                   help="TELEMETRY frames per second (default: the scenario's control rate)")
+    g.add_argument("--firmware-rate", type=_positive("--firmware-rate"), metavar="HZ",
+                   help="PID and encoder rate (default: the model's, 200 Hz)")
+    g.add_argument("--drop", type=_fraction("--drop"), default=0.0, metavar="F", help="drop this fraction of telemetry")
+    g.add_argument("--corrupt", type=_fraction("--corrupt"), default=0.0, metavar="F",
+                   help="flip a bit in this fraction of telemetry frames")
+    g.add_argument("--latency-ms", type=float, default=0.0, metavar="MS", help="delay telemetry by MS")
+    g.add_argument("--silent-at", type=float, metavar="S", help="stop all output at robot time S")
+    g.add_argument("--close-at", type=float, metavar="S", help="close the port and exit at robot time S")
+    g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
+
+
+def register(sub) -> None:
+    e = sub.add_parser("emulate", help="the robot behind a serial port: firmware and physics against the wall clock")
+    e.add_argument("scenario", nargs="?", default="hypotrochoid",
+                   help="the scenario whose robot, initial pose and disturbances to emulate")
+    e.add_argument("--port", metavar="PATH", help="an existing device (one end of a socat pair); default: a new pty")
+    e.add_argument("--duration", type=_positive("--duration"), metavar="S",
+                   help="robot time to run (default: until stopped)")
+    e.add_argument("--watchdog-ms", type=_positive("--watchdog-ms"), metavar="MS",
+                   help="stop the motors after MS without a valid COMMAND (default 200)")
+    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    e.add_argument("--json", action="store_true", help="print what was sent and injected as JSON at exit")
+    _add_emulator_args(e, for_host=False)
+    e.set_defaults(func=cmd_emulate)
+
+    h = sub.add_parser("hil", help="the PC side: the law on this machine, the wheel PIDs on the robot")
+    h.add_argument("scenario", nargs="?", default="hypotrochoid", help="a built-in scenario or a .toml file")
+    h.add_argument("--port", metavar="URL",
+                   help="the robot: /dev/ttyUSB0, /dev/pts/N, socket://host:port, rfc2217://..., spy://...; "
+                        "default: start `twin emulate` on a new pty")
+    h.add_argument("--baud", type=int, default=921600, help="baud rate for a real serial port (default 921600)")
+    h.add_argument("--duration", type=_positive("--duration"), metavar="S",
+                   help="run time in s (overrides the scenario)")
+    h.add_argument("--gains", type=_gains, metavar="KP,KI,KD", help="send SET_GAINS to the robot at start")
+    h.add_argument("--passive", action="store_true", help="only listen and mirror (a robot driven by something else)")
+    h.add_argument("--record", metavar="FILE", help="append every frame to this session file (for twin replay)")
+    h.add_argument("--reconnect", type=_positive("--reconnect"), metavar="S",
+                   help="on a lost link, reopen the port for up to S seconds instead of exiting")
+    h.add_argument("--telemetry-timeout-ms", type=_positive("--telemetry-timeout-ms"), default=250.0, metavar="MS",
+                   help="no telemetry for this long is a lost link (default 250)")
+    h.add_argument("--no-shadow", action="store_true", help="do not run the physics shadow twin")
+    h.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    _add_emulator_args(h, for_host=True)
+    add_output_args(h)
+    h.set_defaults(func=cmd_hil)
+
+    r = sub.add_parser("replay", help="rebuild a recorded HIL session's log, metrics and Rerun recording")
+    r.add_argument("session", help="a file written by twin hil --record")
+    add_output_args(r)
+    r.set_defaults(func=cmd_replay)
+
+
+# -- emulate ----------------------------------------------------------------------------
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    from .emulator import Emulator, EmulatorOptions, RawPort, install_signal_handlers
+
+    scenario = run_scenario(args.scenario, args.set, duration=None)
+    port = None
+    if args.port is not None:
+        try:
+            port = RawPort(args.port)
+        except OSError as e:
+            raise ScenarioError(f"cannot open {args.port}: {e.strerror}") from None
+    opts = EmulatorOptions(speed=args.speed, telemetry_rate_hz=args.telemetry_rate, firmware_rate_hz=args.firmware_rate,
+                           watchdog_s=args.watchdog_ms / 1e3 if args.watchdog_ms else None, duration_s=args.duration,
+                           drop=args.drop, corrupt=args.corrupt, latency_ms=args.latency_ms,
+                           silent_at_s=args.silent_at, close_at_s=args.close_at, seed=args.seed)
+    try:
+        emu = Emulator(scenario, opts, port=port)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    install_signal_handlers(emu)
+    print(f"PORT {emu.port.path}", flush=True)
+    injected = emu.run()
+    report = {"telemetry_sent": injected.telemetry_sent, "dropped": injected.dropped,
+              "corrupted": injected.corrupted, "overruns": injected.overruns,
+              "crc_failures": emu.counters.crc_failures, "stale_commands": emu.counters.stale,
+              "robot_time_s": emu.t}
+    if args.json:
+        print(json.dumps(report), flush=True)
+    else:
+        print("emulator: " + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+                                       for k, v in report.items()), file=sys.stderr)
+    return 0
+
+
+def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", args.scenario, "--speed", repr(args.speed),
+           "--seed", str(args.seed)]
+    for s in args.set:
+        cmd += ["--set", s]
+    for name in ("telemetry_rate", "firmware_rate", "silent_at", "close_at"):
+        v = getattr(args, name)
+        if v is not None:
+            cmd += [f"--{name.replace('_', '-')}", repr(v)]
+    for name in ("drop", "corrupt", "latency_ms"):
+        v = getattr(args, name)
+        if v:
+            cmd += [f"--{name.replace('_', '-')}", repr(v)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    if not line.startswith("PORT "):
+        proc.wait(timeout=10)
+        err = (proc.stderr.read() or "").strip().splitlines()
+        raise TwinError(f"the emulator did not start: {err[-1] if err else 'no output'}")
+    return proc, line.split(" ", 1)[1].strip()
+
+
+def _stop_emulator(proc: subprocess.Popen | None) -> None:
+    if proc is None:
+        return
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    for f in (proc.stdout, proc.stderr):
+        if f is not None:
+            f.close()
+
+
+# -- hil ----------------------------------------------------------------------------------
+
+
+def _scenario_meta(args: argparse.Namespace) -> dict:
+    src = {"source": args.scenario, "overrides": list(args.set)}
+    if args.duration is not None:
+        src["overrides"].append(f"duration_s={args.duration!r}")
+    if args.scenario.endswith(".toml") and os.path.isfile(args.scenario):
+        src["toml"] = Path(args.scenario).read_text()
+    return {"scenario": src}
+
+
+def cmd_hil(args: argparse.Namespace) -> int:
+    from .host import Host, HostOptions
+
+    scenario = run_scenario(args.scenario, args.set, duration=args.duration)
+    if args.record is not None:
+        rec = Path(args.record)
+        if rec.is_dir():
+            raise ScenarioError(f"--record: '{rec}' is a folder")
+    o = prepare_outputs(args, scenario.name)
+    emu = None
+    try:
+        port = args.port
+        if port is None:
+            emu, port = _start_emulator(args)
+        opts = HostOptions(port=port, duration_s=scenario.duration_s, baudrate=args.baud, gains=args.gains,
+                           passive=args.passive, record=Path(args.record) if args.record else None,
+                           reconnect_s=args.reconnect, telemetry_timeout_s=args.telemetry_timeout_ms / 1e3,
+                           shadow=not args.no_shadow, meta=_scenario_meta(args))
+        host = Host(scenario, opts, sinks=[o.sink] if o.sink else [])
+        t0 = time.perf_counter()
+        result = host.run()
+        link = result.metrics["link"]
+    except BaseException:
+        o.abort()
+        _stop_emulator(emu)
+        raise
+    _stop_emulator(emu)
+    lines = [
+        f"link: {link['frames_received']} frames in, {link['frames_sent']} out, {link['crc_failures']} CRC failures, "
+        f"{link['seq_gaps']} lost (sequence gaps), {link['resyncs']} resyncs, {link['reconnects']} reconnects",
+        f"control rate {link['control_rate_hz']:g} Hz; telemetry-to-command latency median "
+        f"{_ms(link['latency_ms_median'])}, p99 {_ms(link['latency_ms_p99'])}; round trip {_ms(link['rtt_ms_median'])}",
+        f"host wall time {time.perf_counter() - t0:.2f} s",
+    ]
+    finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
+    return 0
+
+
+def _ms(v) -> str:
+    return "n/a" if v is None else f"{v:.3f} ms"
+
+
+# -- replay -------------------------------------------------------------------------------
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+    from .session import SessionError
+
+    path = Path(args.session)
+    if not path.is_file():
+        raise ScenarioError(f"session file {path} does not exist")
+    o = prepare_outputs(args, path.stem)
+    try:
+        core, result, truncated = replay(path, sinks=[o.sink] if o.sink else [])
+    except SessionError as e:
+        o.abort()
+        raise ScenarioError(str(e)) from None
+    except BaseException:
+        o.abort()
+        raise
+    result.metrics["replay"] = {"session": str(path), "truncated": truncated}
+    finish_outputs(args, o, result, core.rows, core.scenario,
+                   extra_lines=["the session file ends in a torn record (a crash or an unplug)"] if truncated else ())
+    return 0

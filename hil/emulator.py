@@ -1,0 +1,369 @@
+"""The robot behind a serial port: the twin's firmware and MuJoCo model, against the wall clock.
+
+    emu = Emulator(load_scenario("hypotrochoid"), EmulatorOptions(speed=5.0))
+    print("PORT", emu.port.path)            # a new pseudo-terminal, or the --port device
+    emu.run()                                # until SIGINT/SIGTERM, --duration or --close-at
+
+What it is: `twin.plant.Plant` (the same firmware object and physics as `twin sim`)
+stepped one firmware period at a time, paced so that robot time runs `speed` times the
+wall clock, speaking `hil.protocol` on a raw file descriptor. Per tick, in the order a
+firmware's main loop would: received bytes are decoded and acted on (the UART
+interrupt's work), the plant ticks (encoder sample, PIDs, physics), and on telemetry
+ticks a TELEMETRY frame with that tick's sample goes out. Between ticks it waits in
+`select` on the port, so a PING is answered within the tick.
+
+The firmware's rules (docs/protocol.md): a COMMAND is applied only if its sequence number
+is newer than the last applied one (HELLO starts a new session and resets that); only
+such COMMANDs feed the watchdog; on expiry the wheels brake and the robot stays
+disarmed until a COMMAND carries ARM. Telemetry streams from the first HELLO.
+
+The port: with no path, a new pty pair whose slave end the emulator also holds open, so
+a host may close and reopen it freely. With a path (one end of a `socat` pair), the
+device is opened raw; if it goes away the emulator keeps its physical state (the
+watchdog brakes the wheels), and reopens the same path when it comes back.
+
+Faults for testing, applied to outgoing TELEMETRY: `drop` and `corrupt` (fractions,
+seeded), `latency_ms`; `silent_at_s` stops all output from that robot time; `close_at_s`
+closes the port and ends the run. What was injected is counted in `injected`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import math
+import os
+import select
+import signal
+import time
+import tty
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from twin.firmware import Firmware, FirmwareConfig
+from twin.model import load_robot
+from twin.plant import Plant, divides
+from twin.scenario import Scenario
+
+from . import protocol as P
+
+FIRMWARE_VERSION = (0, 4, 0)
+
+
+class PortGone(Exception):
+    pass
+
+
+class RawPort:
+    """A raw, non-blocking byte port on a file descriptor: a pty master or a device."""
+
+    def __init__(self, path: str | None = None) -> None:
+        self.device_path = path
+        self._slave: int | None = None
+        if path is None:
+            master, slave = os.openpty()
+            tty.setraw(slave)
+            self._slave = slave  # held open: the host may close and reopen the other end
+            self.fd = master
+            self.path = os.ttyname(slave)
+        else:
+            self.fd = self._open(path)
+            self.path = path
+        os.set_blocking(self.fd, False)
+
+    @staticmethod
+    def _open(path: str) -> int:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            tty.setraw(fd)
+        except OSError:
+            pass  # not a terminal (a FIFO, a socket): raw already
+        return fd
+
+    def read(self) -> bytes:
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as e:
+            raise PortGone(e.strerror) from None
+        if not data and self.device_path is not None:
+            raise PortGone("end of file")
+        return data
+
+    def write(self, data: bytes) -> bool:
+        """False when the output buffer is full (nobody reading): the frame is lost."""
+        try:
+            n = os.write(self.fd, data)
+        except BlockingIOError:
+            return False
+        except OSError as e:
+            if e.errno in (errno.EIO, errno.ENXIO, errno.EBADF, errno.EPIPE):
+                raise PortGone(e.strerror) from None
+            raise
+        return n == len(data)
+
+    def reopen(self) -> bool:
+        """Try the same path again (device ports only); True when it is back."""
+        assert self.device_path is not None
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+        try:
+            self.fd = self._open(self.device_path)
+        except OSError:
+            self.fd = -1
+            return False
+        os.set_blocking(self.fd, False)
+        return True
+
+    def close(self) -> None:
+        for fd in (self.fd, self._slave):
+            if fd is not None and fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self.fd = -1
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    speed: float = 1.0
+    telemetry_rate_hz: float | None = None  # default: the scenario's control rate
+    firmware_rate_hz: float | None = None
+    watchdog_s: float | None = None
+    duration_s: float | None = None  # robot time to run; None: until stopped
+    drop: float = 0.0
+    corrupt: float = 0.0
+    latency_ms: float = 0.0
+    silent_at_s: float | None = None
+    close_at_s: float | None = None
+    seed: int = 0
+
+
+@dataclass
+class Injected:
+    telemetry_sent: int = 0
+    dropped: int = 0
+    corrupted: int = 0
+    overruns: int = 0
+
+
+@dataclass
+class _Counters:
+    crc_failures: int = 0
+    overruns: int = 0
+    stale: int = 0
+    rejected: bool = False
+    injected: Injected = field(default_factory=Injected)
+
+
+class Emulator:
+    def __init__(self, scenario: Scenario, options: EmulatorOptions, *, port: RawPort | None = None) -> None:
+        if not (math.isfinite(options.speed) and options.speed > 0):
+            raise ValueError(f"--speed must be > 0, got {options.speed:g}")
+        for name in ("drop", "corrupt"):
+            v = getattr(options, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"--{name} must be a fraction in [0, 1], got {v:g}")
+        self.scenario = sc = scenario
+        self.options = opt = options
+        self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
+        num = self.robot.numerics
+        fw_rate = opt.firmware_rate_hz or sc.firmware_rate_hz or num["firmware_rate_hz"]
+        tel_rate = opt.telemetry_rate_hz or sc.control_rate_hz or num["control_rate_hz"]
+        every = divides(fw_rate, tel_rate)
+        if every is None:
+            raise ValueError(f"the telemetry rate must divide the firmware rate, got {tel_rate:g} Hz "
+                             f"for {fw_rate:g} Hz")
+        cfg = FirmwareConfig(
+            encoder_cpr=self.robot.encoder_cpr, rate_hz=fw_rate, supply_voltage_v=num["supply_voltage_v"],
+            watchdog_s=opt.watchdog_s or sc.watchdog_s or num["watchdog_s"],
+            **{k: v for k, v in (("kp", sc.kp), ("ki", sc.ki), ("kd", sc.kd)) if v is not None},
+        )
+        self.firmware = Firmware(cfg)
+        self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
+        self.telemetry_rate_hz = tel_rate
+        self.ticks_per_telemetry = every
+        self.wheel_limit = num["wheel_speed_max_rad_s"]
+        self.port = port if port is not None else RawPort()
+        self.decoder = P.Decoder()
+        self.seq = P.SeqCounter()
+        self.rng = np.random.default_rng(opt.seed)
+        self.counters = _Counters()
+        self.streaming = False
+        self.last_cmd_seq: int | None = None
+        self.armed_at_s: float | None = None
+        self._delayed: list[tuple[float, bytes]] = []
+        self._stop = False
+        self.t = 0.0
+        self.port_gone_at: float | None = None
+        self.plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+
+    # the loop --------------------------------------------------------------------------
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def run(self) -> Injected:
+        opt = self.options
+        dt = 1.0 / self.firmware.config.rate_hz
+        wall_per_tick = dt / opt.speed
+        start = time.perf_counter()
+        k = 0
+        while not self._stop:
+            t = self.t = k * dt
+            if opt.duration_s is not None and t >= opt.duration_s:
+                break
+            if opt.close_at_s is not None and t >= opt.close_at_s:
+                break
+            self._service_port(t)
+            self.plant.tick(t)
+            if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
+                self._send_telemetry(t)
+            self._flush_delayed()
+            k += 1
+            target = start + k * wall_per_tick
+            while True:
+                wait = target - time.perf_counter()
+                if wait <= 0:
+                    break
+                if self.port.fd >= 0 and self.port_gone_at is None:
+                    ready, _, _ = select.select([self.port.fd], [], [], wait)
+                    if ready:
+                        self._service_port(self.t)
+                else:
+                    time.sleep(wait)
+        # the motors stop before the port closes, as a firmware's shutdown would
+        self.firmware.command(0.0, 0.0, now_s=self.t, enable=False)
+        self.port.close()
+        return self.counters.injected
+
+    # input ---------------------------------------------------------------------------
+
+    def _service_port(self, t: float) -> None:
+        if self.port_gone_at is not None:
+            if self.port.device_path is not None and self.port.reopen():
+                self.port_gone_at = None
+                self.decoder = P.Decoder()
+                self.streaming = False  # the host says HELLO again
+            return
+        try:
+            data = self.port.read()
+        except PortGone:
+            self._lost(t)
+            return
+        if not data:
+            return
+        before = self.decoder.stats.crc_failures + self.decoder.stats.cobs_errors
+        for frame in self.decoder.feed(data):
+            self._handle(frame, t)
+        self.counters.crc_failures += self.decoder.stats.crc_failures + self.decoder.stats.cobs_errors - before
+
+    def _lost(self, t: float) -> None:
+        self.port_gone_at = t
+        if self.port.device_path is None:
+            self._stop = True  # our own pty cannot vanish; a failure here is final
+
+    def _handle(self, frame: P.Frame, t: float) -> None:
+        m = frame.message
+        if isinstance(m, P.Hello):
+            self.streaming = True
+            self.last_cmd_seq = None  # a new session numbers its commands afresh
+            c = self.firmware.config
+            self._send(P.Info(layout_hash=P.LAYOUT_HASH, fw_major=FIRMWARE_VERSION[0], fw_minor=FIRMWARE_VERSION[1],
+                              fw_patch=FIRMWARE_VERSION[2], encoder_cpr=c.encoder_cpr,
+                              firmware_rate_hz=round(c.rate_hz), telemetry_rate_hz=round(self.telemetry_rate_hz),
+                              watchdog_ms=round(c.watchdog_s * 1e3), kp=c.kp, ki=c.ki, kd=c.kd))
+        elif isinstance(m, P.Command):
+            if not P.seq_newer(frame.seq, self.last_cmd_seq):
+                self.counters.stale += 1
+                return
+            self.last_cmd_seq = frame.seq
+            wl, wr = m.w_left, m.w_right
+            if not (math.isfinite(wl) and math.isfinite(wr)):
+                self.counters.rejected = True
+                wl = wr = 0.0
+            lim = self.wheel_limit
+            if abs(wl) > lim or abs(wr) > lim:
+                self.counters.rejected = True
+                wl, wr = max(-lim, min(lim, wl)), max(-lim, min(lim, wr))
+            arm = bool(m.flags & P.ARM)
+            if arm and self.armed_at_s is None:
+                self.armed_at_s = t
+                # the scenario's disturbances run on the session's clock, from the first arming
+                self.plant.schedule([replace(d, start_s=d.start_s + t) for d in self.scenario.disturbances])
+            self.firmware.command(wl, wr, now_s=t, arm=arm, enable=bool(m.flags & P.ENABLE))
+        elif isinstance(m, P.SetGains):
+            ok = all(math.isfinite(g) and g >= 0 for g in (m.kp, m.ki, m.kd))
+            if ok:
+                self.firmware.set_gains(m.kp, m.ki, m.kd)
+            c = self.firmware.config
+            self._send(P.GainsAck(acked_seq=frame.seq, result=P.GAINS_OK if ok else P.GAINS_REJECTED,
+                                  kp=c.kp, ki=c.ki, kd=c.kd))
+        elif isinstance(m, P.Ping):
+            self._send(P.Pong(token=m.token, robot_time_us=round(t * 1e6)))
+
+    # output --------------------------------------------------------------------------
+
+    def _silent(self) -> bool:
+        s = self.options.silent_at_s
+        return s is not None and self.t >= s
+
+    def _send(self, message: P.Message) -> None:
+        if self._silent() or self.port_gone_at is not None:
+            return
+        self._write(P.encode(message, self.seq.take()))
+
+    def _write(self, wire: bytes) -> None:
+        try:
+            if not self.port.write(wire):
+                self.counters.overruns += 1
+                self.counters.injected.overruns += 1
+        except PortGone:
+            self._lost(self.t)
+
+    def _send_telemetry(self, t: float) -> None:
+        if self._silent():
+            return
+        fw, c = self.firmware, self.counters
+        status = fw.status | (P.STATUS_COMMAND_REJECTED if c.rejected else 0)
+        c.rejected = False
+        msg = P.Telemetry(
+            robot_time_us=round(t * 1e6), counts_left=_i32(fw.counts[0]), counts_right=_i32(fw.counts[1]),
+            w_left=fw.measured_rad_s[0], w_right=fw.measured_rad_s[1], duty_left=fw.duty[0], duty_right=fw.duty[1],
+            last_command_seq=self.last_cmd_seq or 0, status=status, crc_failures=c.crc_failures & 0xFFFF,
+            overruns=c.overruns & 0xFFFF, stale_commands=c.stale & 0xFFFF,
+        )
+        wire = P.encode(msg, self.seq.take())
+        inj = c.injected
+        inj.telemetry_sent += 1
+        opt = self.options
+        if opt.drop and self.rng.random() < opt.drop:
+            inj.dropped += 1
+            return
+        if opt.corrupt and self.rng.random() < opt.corrupt:
+            inj.corrupted += 1
+            b = bytearray(wire)
+            i = int(self.rng.integers(1, len(b) - 1))  # inside the frame, not a delimiter
+            b[i] ^= 1 << int(self.rng.integers(0, 8))
+            wire = bytes(b)
+        if opt.latency_ms > 0:
+            self._delayed.append((time.perf_counter() + opt.latency_ms * 1e-3, wire))
+            return
+        self._write(wire)
+
+    def _flush_delayed(self) -> None:
+        if not self._delayed:
+            return
+        now = time.perf_counter()
+        while self._delayed and self._delayed[0][0] <= now:
+            self._write(self._delayed.pop(0)[1])
+
+
+def _i32(n: int) -> int:
+    return ((n + 2**31) % 2**32) - 2**31
+
+
+def install_signal_handlers(emu: Emulator) -> None:
+    signal.signal(signal.SIGTERM, emu.stop)
+    signal.signal(signal.SIGINT, emu.stop)
