@@ -342,6 +342,8 @@ class Host:
         last_arm_sent = -1.0
         last_rx: float | None = None
         late = False
+        stale_prev: int | None = None
+        stale_rising = 0
         link.mark(lambda: self._event("control_start", "the host loop takes over"))
         if arm_pending:
             link.send(P.Command(0.0, 0.0, P.ENABLE | P.ARM))
@@ -378,6 +380,17 @@ class Host:
             else:
                 late = False
             last_rx = t_rx
+            if stale_prev is not None and m.stale_commands != stale_prev:
+                stale_rising += 1
+                if stale_rising >= 5:
+                    # our COMMANDs keep reading as old: the robot's window is off (a garbled
+                    # frame with a far-ahead seq got through); HELLO resets it
+                    link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+                    self._event("warning", "the robot keeps rejecting commands as stale; sent HELLO")
+                    stale_rising = 0
+            else:
+                stale_rising = 0
+            stale_prev = m.stale_commands
             armed = bool(m.status & P.STATUS_ARMED)
             if armed:
                 arm_pending = False

@@ -1,0 +1,293 @@
+"""Hardware in the loop against the emulator, over real pseudo-terminals (and socat)."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil import protocol as P
+from hil.link import Link
+from hil.session import read_session
+from twin.cli import main
+
+WALL_KEYS = {"wall_time_s", "real_time_factor", "link", "replay"}
+
+
+@contextlib.contextmanager
+def emulator(*args: str, port: str | None = None):
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--json"]
+    if port is not None:
+        cmd += ["--port", port]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("PORT "), (line, proc.stderr.read() if proc.poll() is not None else "")
+        proc.port = line.split()[1]
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        proc.report = proc.stdout.read()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def _report(proc) -> dict:
+    return json.loads(proc.report.strip().splitlines()[-1])
+
+
+def _await(link: Link, cls, timeout_s: float = 2.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        item = link.recv(timeout_s=0.1)
+        if item is not None and isinstance(item[1].message, cls):
+            return item[1]
+    raise AssertionError(f"no {cls.__name__} within {timeout_s} s")
+
+
+def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
+    while True:
+        m = _await(link, P.Telemetry).message
+        if m.robot_time_us >= robot_time_s * 1e6:
+            return m
+
+
+def test_handshake_and_set_gains_really_change_the_pids():
+    with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        info = _await(link, P.Info).message
+        assert info.layout_hash == P.LAYOUT_HASH and info.encoder_cpr == 6400
+        assert info.firmware_rate_hz == 200 and info.watchdog_ms == 200
+        assert info.kp == pytest.approx(0.0127) and info.ki == pytest.approx(0.1573)
+
+        def first_duty() -> float:
+            link.mark(lambda: None)  # forget queued frames: only what follows the step counts
+            t = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+            link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
+            m = _telemetry_after(link, t + 0.02)  # a few PID ticks into the step
+            link.send(P.Command(0.0, 0.0, 0))
+            return m.duty_left
+
+        duty_paper = first_duty()
+        seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
+        ack = _await(link, P.GainsAck).message
+        assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == pytest.approx(0.2)
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        assert _await(link, P.Info).message.kp == pytest.approx(0.2)  # the gains in force
+        time.sleep(0.3)
+        duty_new = first_duty()
+        # same step, a proportional gain 16x higher: the duty a few ticks in is far larger
+        assert duty_new > 4 * duty_paper > 0
+        bad = link.send(P.SetGains(kp=float("nan"), ki=0.0, kd=0.0))
+        ack = _await(link, P.GainsAck).message
+        assert ack.acked_seq == bad and ack.result == P.GAINS_REJECTED and ack.kp == pytest.approx(0.2)
+
+
+def test_watchdog_stops_the_wheels_and_stays_latched():
+    with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        _await(link, P.Info)
+        t0 = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+        last = None
+        while True:  # drive for 1 s of robot time, one command per telemetry frame
+            m = _await(link, P.Telemetry).message
+            link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
+            last = m.robot_time_us * 1e-6
+            if last > t0 + 1.0:
+                break
+        assert m.status & P.STATUS_ARMED
+        # the host goes silent
+        stopped_at = None
+        while stopped_at is None:
+            m = _await(link, P.Telemetry).message
+            if not m.status & P.STATUS_ARMED:
+                stopped_at = m.robot_time_us * 1e-6
+                assert m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0 and m.duty_right == 0.0
+        assert stopped_at - last <= 0.25, stopped_at - last
+        # setpoints without ARM do not re-arm it: the latch
+        for _ in range(20):
+            m = _await(link, P.Telemetry).message
+            link.send(P.Command(4.0, 4.0, P.ENABLE))
+        assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0
+        link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
+        m = _await(link, P.Telemetry).message
+        m = _await(link, P.Telemetry).message
+        assert m.status & P.STATUS_ARMED and not m.status & P.STATUS_WATCHDOG
+
+
+def test_stale_commands_are_counted_not_applied():
+    with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        _await(link, P.Info)
+        link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
+        link.tx_seq.next_out = 0  # replay an old sequence number
+        link.send(P.Command(9.0, 9.0, P.ENABLE))
+        time.sleep(0.1)
+        m = _await(link, P.Telemetry).message
+        assert m.stale_commands >= 1 and m.last_command_seq == 1
+
+
+def _final_xy(csv_path: Path) -> tuple[float, float]:
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return float(rows[-1]["x"]), float(rows[-1]["y"])
+
+
+def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
+    assert main(["sim", "hypotrochoid", "--duration", "20", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["hil", "hypotrochoid", "--duration", "20", "--speed", "5", "--out", str(tmp_path / "hil"),
+                 "--record", str(tmp_path / "s.twinsession"), "--json"]) == 0
+    metrics = json.loads(_last_json(capsys))
+    xs, ys = _final_xy(tmp_path / "sim" / "timeseries.csv")
+    xh, yh = _final_xy(tmp_path / "hil" / "timeseries.csv")
+    assert np.hypot(xs - xh, ys - yh) < 0.01, (xs, ys, xh, yh)
+    link = metrics["link"]
+    assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["control_rate_hz"] == 100
+    assert metrics["shadow"]["position_divergence_max_m"] < 0.01
+    # the replay gives the live run's numbers
+    assert main(["replay", str(tmp_path / "s.twinsession"), "--json", "--out", str(tmp_path / "replay")]) == 0
+    replayed = json.loads(_last_json(capsys))
+    assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
+        {k: v for k, v in metrics.items() if k not in WALL_KEYS}
+    live = np.genfromtxt(tmp_path / "hil" / "timeseries.csv", delimiter=",", names=True)
+    again = np.genfromtxt(tmp_path / "replay" / "timeseries.csv", delimiter=",", names=True)
+    for col in ("t", "x", "y", "X2", "wL_cmd", "wR_meas", "x_shadow", "wall_time_s"):
+        assert np.array_equal(live[col], again[col], equal_nan=True), col
+
+
+def _last_json(capsys) -> str:
+    out = capsys.readouterr().out
+    start = out.index("{")
+    return out[start:]
+
+
+def test_injected_faults_are_counted_on_both_sides():
+    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7") as emu:
+        link = Link.open(emu.port)
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        _await(link, P.Info)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:  # 8 s of robot time, 800 frames
+            link.recv(timeout_s=0.1)
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(timeout=10)
+        time.sleep(0.2)  # the reader takes the last bytes
+        st = link.stats()
+        link.close()
+    rep = _report(emu)
+    lost = rep["dropped"] + rep["corrupted"]
+    assert rep["dropped"] > 10 and rep["corrupted"] > 10
+    # every corrupted frame is rejected by some check (CRC, COBS, length), none passes
+    rejected = st.decoder["crc_failures"] + st.decoder["cobs_errors"] + st.decoder["bad_length"]
+    assert rep["corrupted"] <= rejected <= 2 * rep["corrupted"]
+    # what the host saw lost by sequence number is what was dropped or corrupted
+    # (a loss in the very last frames cannot show as a gap: nothing follows it)
+    assert lost - 2 <= st.seq_gaps <= lost
+    telemetry_received = st.frames_received - 1  # the INFO
+    assert telemetry_received + lost == rep["telemetry_sent"]
+
+
+def test_a_run_over_a_noisy_link_goes_on(tmp_path, capsys):
+    rc = main(["hil", "circle", "--duration", "6", "--speed", "5", "--drop", "0.02", "--corrupt", "0.02",
+               "--json"])
+    assert rc == 0
+    m = json.loads(_last_json(capsys))
+    assert m["link"]["seq_gaps"] > 0 and m["link"]["crc_failures"] + m["link"]["resyncs"] > 0
+    assert m["duration_s"] == 6.0
+
+
+@pytest.mark.parametrize("fault, words", [("--silent-at", "no telemetry for 250 ms"),
+                                          ("--close-at", "the port went away")])
+def test_host_exits_with_one_line_when_the_robot_goes_away(tmp_path, fault, words):
+    session = tmp_path / "s.twinsession"
+    with emulator("circle", "--speed", "2", fault, "3") as emu:
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "twin.cli", "hil", "circle", "--duration", "30", "--port", emu.port,
+                            "--record", str(session)], capture_output=True, text=True, timeout=60)
+        elapsed = time.monotonic() - t0
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr and words in lines[0], r.stderr
+    assert elapsed < 3.0 / 2 + 5.0  # 1.5 s of wall time to the fault, then detection and exit
+    meta, records, truncated = read_session(session)
+    assert meta["duration_s"] == 30 and not truncated
+    rx = [P.parse_body(d) for k, _, d in records if k == 2]
+    tel = [f.message for f in rx if f is not None and isinstance(f.message, P.Telemetry)]
+    assert tel and tel[-1].robot_time_us > 2.5e6  # the file holds the run up to the fault
+
+
+def test_a_port_that_does_not_exist_or_is_busy_is_one_line_exit_2(tmp_path, capsys):
+    assert main(["hil", "circle", "--port", str(tmp_path / "ttyUSB9")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist" in err[0]
+    with emulator("circle") as emu:
+        import serial
+
+        held = serial.Serial(emu.port, exclusive=True)
+        try:
+            assert main(["hil", "circle", "--port", emu.port, "--duration", "1"]) == 2
+        finally:
+            held.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and emu.port in err[0]
+
+
+@pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed (.ci/run installs it)")
+def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
+    robot, host = tmp_path / "robot", tmp_path / "host"
+
+    def start_socat():
+        p = subprocess.Popen(["socat", f"pty,raw,echo=0,link={robot}", f"pty,raw,echo=0,link={host}"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 5
+        while not (robot.exists() and host.exists()):
+            assert time.monotonic() < deadline, "socat did not make its ptys"
+            time.sleep(0.02)
+        return p
+
+    socat = start_socat()
+    session = tmp_path / "s.twinsession"
+    with emulator("circle", "--speed", "2", port=str(robot)):
+        cmd = [sys.executable, "-m", "twin.cli", "hil", "circle", "--duration", "12", "--port", str(host),
+               "--reconnect", "10", "--record", str(session), "--json"]
+        hostp = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(2.5)  # about 5 s of robot time
+            socat.terminate()
+            socat.wait(timeout=5)
+            time.sleep(0.6)  # the cable is out
+            socat = start_socat()
+            out, err = hostp.communicate(timeout=60)
+        finally:
+            if hostp.poll() is None:
+                hostp.kill()
+            socat.terminate()
+            socat.wait(timeout=5)
+    assert hostp.returncode == 0, err
+    m = json.loads(out[out.index("{"):])
+    assert m["link"]["reconnects"] >= 1
+    _, records, _ = read_session(session)
+    kinds = [d["kind"] for k, _, d in records if k == 4]
+    assert "gap_start" in kinds and "gap_end" in kinds
+    # tracking resumed after the gap and ran to the end on the same session file
+    assert m["duration_s"] == 12.0 and m["path_error_final_m"] < 0.2
+    t_last = max(f.message.robot_time_us for f in (P.parse_body(d) for k, _, d in records if k == 2)
+                 if f is not None and isinstance(f.message, P.Telemetry))
+    t_first = min(f.message.robot_time_us for f in (P.parse_body(d) for k, _, d in records if k == 2)
+                  if f is not None and isinstance(f.message, P.Telemetry))
+    assert (t_last - t_first) * 1e-6 >= 12.0
