@@ -291,3 +291,35 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
     t_first = min(f.message.robot_time_us for f in (P.parse_body(d) for k, _, d in records if k == 2)
                   if f is not None and isinstance(f.message, P.Telemetry))
     assert (t_last - t_first) * 1e-6 >= 12.0
+
+
+def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
+    from test_rerun import read_rrd
+
+    live_rrd, again_rrd, session = tmp_path / "live.rrd", tmp_path / "again.rrd", tmp_path / "s.twinsession"
+    assert main(["hil", "circle", "--duration", "4", "--speed", "5", "--rrd", str(live_rrd),
+                 "--record", str(session)]) == 0
+    assert main(["replay", str(session), "--rrd", str(again_rrd)]) == 0
+    live, again = read_rrd(live_rrd), read_rrd(again_rrd)
+    for path in ("/plots/states/X2", "/plots/wheels/left/measured", "/plots/wheels/left/shadow",
+                 "/plots/divergence/position", "/world/robot/bodies/chassis", "/world/shadow/trail"):
+        assert live[path]["timelines"] == {"sim_time", "robot_time", "wall_time"}, path
+        assert len(live[path]["t"]) == len(again[path]["t"]) > 100, path
+    x2 = [np.array([v[0] for v in r["/plots/states/X2"]["columns"]["Scalars:scalars"]]) for r in (live, again)]
+    assert np.array_equal(x2[0], x2[1])
+    assert len(x2[0]) == 401  # 4 s at 100 Hz, both ends
+    texts = [v[0] for v in live["/events/link"]["columns"]["TextLog:text"]]
+    assert texts == [v[0] for v in again["/events/link"]["columns"]["TextLog:text"]]
+    # the mirror's chassis follows the robot's odometry: it moves, and ends where the log does
+    xyz = np.array(live["/world/robot/bodies/chassis"]["columns"]["Transform3D:translation"],
+                   dtype=float).reshape(-1, 3)
+    assert np.ptp(xyz[:, 0]) > 0.1
+
+
+def test_passive_host_listens_and_sends_nothing(capsys):
+    with emulator("circle", "--speed", "4") as emu:
+        assert main(["hil", "circle", "--port", emu.port, "--passive", "--duration", "2", "--json"]) == 0
+    m = json.loads(_last_json(capsys))
+    # HELLO and the PINGs only: no COMMAND, so the robot never armed and never moved
+    assert m["link"]["frames_sent"] == 1 + 5
+    assert m["max_wheel_speed_rad_s"] == 0.0
