@@ -323,3 +323,24 @@ def test_passive_host_listens_and_sends_nothing(capsys):
     # HELLO and the PINGs only: no COMMAND, so the robot never armed and never moved
     assert m["link"]["frames_sent"] == 1 + 5
     assert m["max_wheel_speed_rad_s"] == 0.0
+
+
+def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
+    session = tmp_path / "s.twinsession"
+    assert main(["hil", "line", "--duration", "2", "--speed", "5", "--record", str(session)]) == 0
+    capsys.readouterr()
+    torn = tmp_path / "torn.twinsession"
+    raw = session.read_bytes()
+    torn.write_bytes(raw[: len(raw) - 7])  # an unplug mid-record
+    assert main(["replay", str(torn), "--json"]) == 0
+    m = json.loads(_last_json(capsys))
+    assert m["replay"]["truncated"] is True and m["duration_s"] == 2.0
+    for name, content in (("other.twinsession", b"TWIN-SESSION 9\n" + raw[15:]), ("junk.twinsession", b"hello"),
+                          ("empty.twinsession", b"")):
+        f = tmp_path / name
+        f.write_bytes(content)
+        assert main(["replay", str(f), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(f) in err[0], err
+    assert not (tmp_path / "o" / "metrics.json").exists()
+    assert main(["replay", str(tmp_path / "missing.twinsession")]) == 2
