@@ -43,22 +43,29 @@ _ARRAY = SimpleNamespace(
 _SCALAR_TYPES = (float, int, np.floating, np.integer)
 
 
+# `type(x) is float` first: these run a few hundred thousand times a simulated run, and
+# the exact-type test costs a third of isinstance against a tuple
+
+
 def is_scalar(*xs: object) -> bool:
     """True when every argument is a plain number (not an array)."""
-    return all(isinstance(x, _SCALAR_TYPES) for x in xs)
+    for x in xs:
+        if type(x) is not float and not isinstance(x, _SCALAR_TYPES):
+            return False
+    return True
 
 
 def ops(*xs: object) -> SimpleNamespace:
     """The math namespace for these arguments: `math` if all are scalars, else numpy."""
     for x in xs:
-        if not isinstance(x, _SCALAR_TYPES):
+        if type(x) is not float and not isinstance(x, _SCALAR_TYPES):
             return _ARRAY
     return _SCALAR
 
 
 def clip(x, lo, hi):
-    """Clip a scalar or an array to [lo, hi]."""
-    if is_scalar(x, lo, hi):
+    """Clip a scalar or an array to [lo, hi] (the bounds are scalars or arrays)."""
+    if (type(x) is float and type(lo) is float and type(hi) is float) or is_scalar(x, lo, hi):
         return lo if x < lo else hi if x > hi else x
     return np.clip(x, lo, hi)
 

@@ -59,6 +59,8 @@ class PIDState(NamedTuple):
 
 def pid_step(error, state: PIDState, p: PIDParams):
     """One PID update. Returns (u, new_state); u is saturated to [u_min, u_max]."""
+    if type(error) is float:
+        return _pid_step_float(error, state, p)
     if p.kd > 0.0:
         tf = p.kd / (max(p.kp, 1e-12) * p.derivative_filter_n)
         d = (tf * state.derivative + p.kd * (error - state.prev_error)) / (tf + p.dt_s)
@@ -82,4 +84,28 @@ def pid_step(error, state: PIDState, p: PIDParams):
         integral = np.where(up, np.minimum(i_next, np.maximum(state.integral, hi)),
                             np.where(down, np.maximum(i_next, np.minimum(state.integral, lo)), i_next))
     u = clip(p.kp * error + integral + d, p.u_min, p.u_max)
+    return u, PIDState(integral, d, error)
+
+
+def _pid_step_float(error: float, state: PIDState, p: PIDParams) -> tuple[float, PIDState]:
+    """pid_step for one wheel: the same operations in the same order (so the same
+    result to the last bit), without the scalar-or-array dispatch. The firmware runs it
+    twice a tick, 60 000 times a 150 s run."""
+    integral0, deriv0, prev = state
+    if p.kd > 0.0:
+        tf = p.kd / (max(p.kp, 1e-12) * p.derivative_filter_n)
+        d = (tf * deriv0 + p.kd * (error - prev)) / (tf + p.dt_s)
+    else:
+        d = 0.0 * error
+    i_next = integral0 + p.ki * error * p.dt_s
+    pd = p.kp * error + d
+    hi, lo = p.u_max - pd, p.u_min - pd
+    if error > 0 and i_next > hi:
+        integral = min(i_next, max(integral0, hi))
+    elif error < 0 and i_next < lo:
+        integral = max(i_next, min(integral0, lo))
+    else:
+        integral = i_next
+    u = p.kp * error + integral + d
+    u = p.u_min if u < p.u_min else p.u_max if u > p.u_max else u
     return u, PIDState(integral, d, error)

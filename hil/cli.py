@@ -114,6 +114,12 @@ def register(sub) -> None:
     add_output_args(h)
     h.set_defaults(func=cmd_hil)
 
+    b = sub.add_parser("bench", help="measure the loops against MuJoCo's own stepping, on this machine")
+    b.add_argument("--quick", action="store_true", help="a short version (10 s simulated, 2 s of HIL) for CI")
+    b.add_argument("--json", action="store_true", help="print every figure as JSON")
+    b.add_argument("--out", metavar="FILE", help="also write the JSON figures to FILE")
+    b.set_defaults(func=cmd_bench)
+
     r = sub.add_parser("replay", help="rebuild a recorded HIL session's log, metrics and Rerun recording")
     r.add_argument("session", help="a file written by twin hil --record")
     add_output_args(r)
@@ -269,4 +275,22 @@ def cmd_replay(args: argparse.Namespace) -> int:
     result.metrics["replay"] = {"session": str(path), "truncated": truncated}
     finish_outputs(args, o, result, core.rows, core.scenario,
                    extra_lines=["the session file ends in a torn record (a crash or an unplug)"] if truncated else ())
+    return 0
+
+
+# -- bench --------------------------------------------------------------------------------
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from twin.outputs import atomic_write
+
+    from .bench import format_table, run_bench, to_json
+
+    out = Path(args.out) if args.out else None
+    if out is not None and (out.is_dir() or not out.parent.exists()):
+        raise ScenarioError(f"--out: cannot write '{out}' (a folder, or its folder does not exist)")
+    figures = run_bench(quick=args.quick, progress=lambda msg: print(f"bench: {msg} ...", file=sys.stderr))
+    if out is not None:
+        atomic_write(out, lambda f: f.write(to_json(figures) + "\n"))
+    print(to_json(figures) if args.json else format_table(figures))
     return 0

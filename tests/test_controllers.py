@@ -185,3 +185,14 @@ def test_pid_derivative_is_filtered_when_kd_positive():
     tf = p.kd / (p.kp * p.derivative_filter_n)
     assert st.derivative == pytest.approx(p.kd / (tf + p.dt_s))
     assert pid_step(1.0, PIDState(), PIDParams(kd=0.0))[1].derivative == 0.0
+
+
+def test_pid_float_path_matches_the_array_path():
+    rng = np.random.default_rng(4)
+    for kd in (0.0, 0.002):
+        p = PIDParams(kp=0.05, ki=0.5, kd=kd)
+        s_f, s_a = PIDState(), PIDState(np.zeros(1), np.zeros(1), np.zeros(1))
+        for e in rng.normal(0, 20, 500):
+            u_f, s_f = pid_step(float(e), s_f, p)
+            u_a, s_a = pid_step(np.array([e]), s_a, p)
+            assert u_f == u_a[0] and s_f.integral == s_a.integral[0] and s_f.derivative == s_a.derivative[0]

@@ -122,12 +122,14 @@ class Firmware:
             self._disarm()
         if not self.armed:
             return 0.0, 0.0
-        p = self._pid
-        for i in (0, 1):
-            u, self._state[i] = pid_step(self.setpoint_rad_s[i] - self.measured_rad_s[i], self._state[i], p)
-            self.duty[i] = u
-            self.saturated[i] = u >= p.u_max or u <= p.u_min
-        return self.duty[0], self.duty[1]
+        p, st, sp, meas = self._pid, self._state, self.setpoint_rad_s, self.measured_rad_s
+        ul, st[0] = pid_step(sp[0] - meas[0], st[0], p)
+        ur, st[1] = pid_step(sp[1] - meas[1], st[1], p)
+        duty, sat = self.duty, self.saturated
+        duty[0], duty[1] = ul, ur
+        sat[0] = ul >= p.u_max or ul <= p.u_min
+        sat[1] = ur >= p.u_max or ur <= p.u_min
+        return ul, ur
 
     @property
     def status(self) -> int:

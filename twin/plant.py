@@ -120,6 +120,37 @@ class Plant:
             raise SimulationDiverged(tt + 1.0 / self.firmware_rate_hz,
                                      f"MuJoCo: {text}; check the timestep, gains and forces")
 
+    def advance(self, t: float, n: int) -> None:
+        """n firmware periods from time t: `tick` n times, with what it reads bound once.
+
+        The same steps as `tick` (which stays the one-period reference); this is the
+        loop `twin sim` runs between control instants, 30 000 periods a 150 s run, where
+        attribute lookups and a call per period are a tenth of the Python time."""
+        if n <= 0:
+            return
+        if self.active or self._noisy or t + (n - 1) / self.firmware_rate_hz + 1e-9 >= self._next_start_s:
+            dt = 1.0 / self.firmware_rate_hz
+            for j in range(n):
+                self.tick(t + j * dt)
+            return
+        d, m = self.data, self.model
+        qp, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+        ql, qr, dl, dr, al, ar = self._ql, self._qr, self._dl, self._dr, self._al, self._ar
+        cpr, fw_tick, step, nstep = self.counts_per_rad, self._fw_tick, self._step, self.n_phys_per_tick
+        gl, gr = self._gear_k
+        oc, vf, supply = self.open_circuit, self.voltage_factor, self.supply_v
+        warn, floor = self._warn_bad, math.floor
+        dt = 1.0 / self.firmware_rate_hz
+        for j in range(n):
+            tt = t + j * dt
+            duty_l, duty_r = fw_tick(floor(qp[ql] * cpr), floor(qp[qr] * cpr), now_s=tt)
+            ctrl[al] = gl * qvel[dl] if oc[0] else duty_l * supply * vf[0]
+            ctrl[ar] = gr * qvel[dr] if oc[1] else duty_r * supply * vf[1]
+            step(m, d, nstep=nstep)
+            if warn.number > 0:
+                text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
+                raise SimulationDiverged(tt + dt, f"MuJoCo: {text}; check the timestep, gains and forces")
+
     def _disturb(self, tt: float) -> None:
         pending, active = self._pending, self.active
         while pending and pending[0].start_s <= tt + 1e-9:

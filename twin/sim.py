@@ -138,9 +138,8 @@ class Simulation:
         traj = sc.trajectory
         tp = self.tracking
         truth = sc.pose_source == "truth"
-        dt_tick = 1.0 / self.firmware_rate_hz
         n_ticks = self.n_ticks_per_control
-        tick = pl.tick
+        advance = pl.advance
         # the per-period reads, inlined: the loop runs 15 000 times a 150 s run
         d = self.data
         qpos, qvel, ctrl, force = d.qpos, d.qvel, d.ctrl, d.actuator_force
@@ -188,8 +187,7 @@ class Simulation:
             if k == self.n_control:
                 break
             # -- the robot: firmware ticks and physics until the next control instant
-            for j in range(n_ticks):
-                tick(t + j * dt_tick)
+            advance(t, n_ticks)
         pl.stop_disturbances()
         metrics = compute_metrics(self, wall_time_s=time.perf_counter() - wall0)
         result = Result(sc, self.log, metrics, metrics["wall_time_s"])

@@ -1,0 +1,56 @@
+"""`twin bench --quick`: a smoke test. It checks the figures exist and make sense, never
+that they meet a target: timings are measured, not asserted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from twin.firmware import Firmware, FirmwareConfig
+from twin.model import load_robot
+from twin.plant import Plant
+
+
+def test_bench_quick_prints_every_figure(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "twin.cli", "bench", "--quick", "--json", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    f = json.loads(r.stdout)
+    assert json.loads(out.read_text()) == f
+    for key in ("raw_s", "sim_s", "sim_over_raw", "real_time_factor", "rrd_s", "hil_latency_median_ms",
+                "hil_latency_p99_ms", "peak_rss_mb", "peak_rss_rrd_mb"):
+        assert isinstance(f[key], float) and f[key] > 0, key
+    assert isinstance(f["rrd_overhead"], float) and f["rrd_overhead"] > -1.0  # a fraction
+    assert isinstance(f["hil_frames_lost"], int) and f["hil_frames_lost"] >= 0
+    for k in ("raw", "sim", "rrd"):
+        d = f["details"][k]
+        assert d["min"] <= d["median"] <= d["max"] and d["n"] >= 5
+    assert f["details"]["hil"]["latency_ms"]["median"] <= f["details"]["hil"]["latency_ms"]["p99"]
+    m = f["machine"]
+    assert m["cores"] >= 1 and m["cpu"] and m["mujoco"] and m["numpy"] and m["rerun_sdk"]
+    assert f["timestep_s"] == 0.001 and f["firmware_rate_hz"] == 200 and f["control_rate_hz"] == 100
+
+
+def test_plant_advance_is_tick_by_tick():
+    """The fast loop `advance` and the reference `tick` give the same robot to the bit."""
+    states = []
+    for fast in (False, True):
+        robot = load_robot("scene")
+        fw = Firmware(FirmwareConfig())
+        plant = Plant(robot, fw)
+        plant.reset(0.0, 0.0, 0.3)
+        for k in range(200):  # 2 s at 100 Hz, two firmware ticks a period
+            t = k / 100
+            fw.command(3.0 + np.sin(t), 2.0, now_s=t)
+            if fast:
+                plant.advance(t, 2)
+            else:
+                plant.tick(t)
+                plant.tick(t + 0.005)
+        states.append((robot.data.qpos.copy(), robot.data.qvel.copy(), tuple(fw.duty), tuple(fw.counts)))
+    assert np.array_equal(states[0][0], states[1][0]) and np.array_equal(states[0][1], states[1][1])
+    assert states[0][2:] == states[1][2:]
