@@ -62,6 +62,7 @@ class Firmware:
     def __init__(self, config: FirmwareConfig) -> None:
         self.config = config
         self._pid = config.pid
+        self._watchdog_s = config.watchdog_s
         self._rad_per_count_tick = 2.0 * math.pi / config.encoder_cpr * config.rate_hz
         self.reset()
 
@@ -106,18 +107,20 @@ class Firmware:
     def tick(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
         """One timer interrupt: sample encoders, run the PIDs, return the duties."""
         self.ticks += 1
-        self.counts[0] = counts_left
-        self.counts[1] = counts_right
+        counts = self.counts
+        counts[0] = counts_left
+        counts[1] = counts_right
         prev = self._prev_counts
         if prev is None:
             self._prev_counts = [counts_left, counts_right]
         else:
             k = self._rad_per_count_tick
-            self.measured_rad_s[0] = (counts_left - prev[0]) * k
-            self.measured_rad_s[1] = (counts_right - prev[1]) * k
+            meas = self.measured_rad_s
+            meas[0] = (counts_left - prev[0]) * k
+            meas[1] = (counts_right - prev[1]) * k
             prev[0] = counts_left
             prev[1] = counts_right
-        if self.armed and (self._last_command_s is None or now_s - self._last_command_s > self.config.watchdog_s):
+        if self.armed and (self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s):
             self.watchdog_tripped = True
             self._disarm()
         if not self.armed:

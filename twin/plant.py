@@ -143,9 +143,10 @@ class Plant:
         dt = 1.0 / self.firmware_rate_hz
         for j in range(n):
             tt = t + j * dt
-            duty_l, duty_r = fw_tick(floor(qp[ql] * cpr), floor(qp[qr] * cpr), now_s=tt)
-            ctrl[al] = gl * qvel[dl] if oc[0] else duty_l * supply * vf[0]
-            ctrl[ar] = gr * qvel[dr] if oc[1] else duty_r * supply * vf[1]
+            # .item(): a Python float straight away, half the cost of indexing then converting
+            duty_l, duty_r = fw_tick(floor(qp.item(ql) * cpr), floor(qp.item(qr) * cpr), now_s=tt)
+            ctrl[al] = gl * qvel.item(dl) if oc[0] else duty_l * supply * vf[0]
+            ctrl[ar] = gr * qvel.item(dr) if oc[1] else duty_r * supply * vf[1]
             step(m, d, nstep=nstep)
             if warn.number > 0:
                 text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"

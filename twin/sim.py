@@ -153,38 +153,57 @@ class Simulation:
         for s in self.sinks:
             s.on_start(self)
         table = self.table
+        # with no sink reading the table live, rows go in blocks: one numpy conversion of
+        # many tuples costs half of converting each row alone
+        block: list[tuple] | None = [] if not self.sinks else None
+        block_start = 0
+        sinks = self.sinks
+        rate = self.control_rate_hz
+        n_control = self.n_control
+        measured, duty = fw.measured_rad_s, fw.duty
+        command = fw.command
+        sample = traj.sample
         t = 0.0
-        for k in range(self.n_control + 1):
-            t = k / self.control_rate_hz
+        for k in range(n_control + 1):
+            t = k / rate
             # -- the host: counts since last period -> odometry -> law -> setpoints
             cl, cr = fw.counts
             dlr = (cl - counts_prev[0]) * rad_per_count
             drr = (cr - counts_prev[1]) * rad_per_count
             counts_prev = (cl, cr)
-            qw, qx, qy, qz = qpos[q0 + 3], qpos[q0 + 4], qpos[q0 + 5], qpos[q0 + 6]
+            xt, yt, _, qw, qx, qy, qz = qpos[q0:q0 + 7].tolist()
             yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
             theta_true += wrap_angle(yaw - yaw_prev)
             yaw_prev = yaw
-            xt, yt = float(qpos[q0]), float(qpos[q0 + 1])
-            ref = traj.sample(t, unwrap=False)
+            ref = sample(t, unwrap=False)
             sp, state = tracking_step(ref, dlr, drr, state, tp, pose_override=(xt, yt, theta_true) if truth else None)
-            fw.command(sp.w_left, sp.w_right, now_s=t)
+            wl, wr = sp.w_left, sp.w_right
+            command(wl, wr, now_s=t)
             law = sp.law
             # -- record this instant
-            table[k] = (
+            row = (
                 t, ref.x, ref.y, ref.theta, xt, yt, theta_true, state.x, state.y, state.theta,
                 math.nan, math.nan, math.nan, math.nan, math.nan, law.X1, law.X2, law.X3, law.V, law.Vdot,
                 law.v1_raw, law.omega1_raw, law.v1, law.omega1, float(law.held), sp.wheel_scale,
-                sp.w_left, sp.w_right, fw.measured_rad_s[0], fw.measured_rad_s[1],
-                float(qvel[dl]), float(qvel[dr]), fw.duty[0], fw.duty[1], float(ctrl[al]), float(ctrl[ar]),
-                float(force[al]) / kl, float(force[ar]) / kr,
+                wl, wr, measured[0], measured[1],
+                qvel.item(dl), qvel.item(dr), duty[0], duty[1], ctrl.item(al), ctrl.item(ar),
+                force.item(al) / kl, force.item(ar) / kr,
             )
-            self.rows = k + 1
-            for s in self.sinks:
-                s.on_step(self, k)
+            if block is None:
+                table[k] = row
+                self.rows = k + 1
+                for s in sinks:
+                    s.on_step(self, k)
+            else:
+                block.append(row)
+                if len(block) == 256 or k == n_control:
+                    table[block_start:k + 1] = block
+                    block.clear()
+                    block_start = k + 1
+                    self.rows = k + 1
             if progress is not None and k % 100 == 0:
                 progress(t / sc.duration_s)
-            if k == self.n_control:
+            if k == n_control:
                 break
             # -- the robot: firmware ticks and physics until the next control instant
             advance(t, n_ticks)
