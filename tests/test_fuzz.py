@@ -1,0 +1,162 @@
+"""Protocol fuzzing: hypothesis for properties, a seeded stress run for volume.
+
+The stress run feeds at least 1 000 000 bytes (50 000 000 with `pytest --slow`) of valid
+frames, random garbage and mutated frames (bit flips, truncations, insertions,
+duplicates) to one decoder in random chunks, and checks: nothing raises, the buffer
+never passes 64 bytes, every valid frame comes out in order, and the corrupted frames
+that get through stay within what a 16-bit CRC allows.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil import protocol as P
+
+_FIELD = {
+    "B": st.integers(0, 2**8 - 1), "H": st.integers(0, 2**16 - 1), "I": st.integers(0, 2**32 - 1),
+    "Q": st.integers(0, 2**64 - 1), "i": st.integers(-2**31, 2**31 - 1),
+    # any f32 bit pattern but NaN (NaN != NaN would fail equality, not the protocol)
+    "f": st.floats(width=32, allow_nan=False),
+}
+
+
+def message_strategy(cls):
+    codes = cls.LAYOUT.format.lstrip("<")
+    return st.tuples(*[_FIELD[c] for c in codes]).map(lambda vals: cls(*vals))
+
+
+any_message = st.one_of([message_strategy(c) for c in P.MESSAGES.values()])
+
+
+@settings(max_examples=400, deadline=None)
+@given(msg=any_message, seq=st.integers(0, 65535))
+def test_every_message_round_trips(msg, seq):
+    (f,) = P.Decoder().feed(P.encode(msg, seq))
+    assert f.message == msg and f.seq == seq and f.type == msg.TYPE
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(parts=st.lists(st.tuples(st.binary(max_size=200), any_message, st.integers(0, 65535)), max_size=12),
+       tail=st.binary(max_size=300), cuts=st.lists(st.integers(1, 64), max_size=40))
+def test_frames_in_any_garbage_and_chunking_come_out(parts, tail, cuts):
+    stream = b"".join(g + P.encode(m, s) for g, m, s in parts) + tail
+    dec = P.Decoder()
+    out = []
+    i = 0
+    for c in cuts:
+        out += dec.feed(stream[i:i + c])
+        assert dec.buffered <= P.MAX_ENCODED
+        i += c
+    out += dec.feed(stream[i:])
+    got = [(f.message, f.seq) for f in out]
+    want = [(m, s) for _, m, s in parts]
+    it = iter(got)
+    assert all(w in it for w in want), "a valid frame was lost"  # want is a subsequence of got
+
+
+def _mutate(wire: bytes, rng) -> bytes:
+    b = bytearray(wire)
+    kind = rng.integers(0, 4)
+    if kind == 0:  # flip 1 to 3 bits inside the frame
+        for _ in range(int(rng.integers(1, 4))):
+            i = int(rng.integers(1, len(b) - 1))
+            b[i] ^= 1 << int(rng.integers(0, 8))
+    elif kind == 1:  # truncated: the tail lost
+        b = b[: int(rng.integers(2, len(b) - 1))] + b"\x00"
+    elif kind == 2:  # a byte inserted
+        i = int(rng.integers(1, len(b) - 1))
+        b[i:i] = bytes([int(rng.integers(1, 256))])
+    else:  # a byte dropped
+        i = int(rng.integers(1, len(b) - 1))
+        del b[i]
+    return bytes(b)
+
+
+def test_seeded_stress(request):
+    total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
+    rng = np.random.default_rng(2026)
+    msgs = [c for c in P.MESSAGES.values()]
+    dec = P.Decoder()
+    sent_valid: list[bytes] = []
+    mutated = garbage_runs = 0
+    fed = 0
+    chunks: list[bytes] = []
+    while fed < total:
+        r = rng.random()
+        cls = msgs[int(rng.integers(0, len(msgs)))]
+        vals = []
+        for code in cls.LAYOUT.format.lstrip("<"):
+            if code == "f":
+                vals.append(float(np.float32(rng.normal(0, 100))))
+            else:
+                size = struct.calcsize(code)
+                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
+                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
+        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
+        if r < 0.5:
+            piece = wire
+            sent_valid.append(P.Decoder().feed(wire)[0].body)
+        elif r < 0.8:
+            piece = _mutate(wire, rng)
+            if piece == wire:  # two flips of the same bit: not a corruption after all
+                sent_valid.append(P.Decoder().feed(wire)[0].body)
+            else:
+                mutated += 1
+        else:
+            piece = rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
+            garbage_runs += 1 + piece.count(0)
+        chunks.append(piece)
+        fed += len(piece)
+    stream = b"".join(chunks)
+    out = []
+    i = 0
+    while i < len(stream):
+        n = int(rng.integers(1, 4096))
+        out += dec.feed(stream[i:i + n])
+        assert dec.buffered <= P.MAX_ENCODED
+        i += n
+    bodies = [f.body for f in out]
+    it = iter(bodies)
+    assert all(b in it for b in sent_valid), "a valid frame was lost"
+    # frames that came out but were never sent whole: corruption the checks let through
+    false_accepts = len(bodies) - len(sent_valid)
+    candidates = mutated + garbage_runs
+    expected = candidates * 2.0**-16  # an upper bound: most mutations never reach the CRC
+    assert false_accepts <= expected + 5 * np.sqrt(expected) + 3, (false_accepts, expected)
+    s = dec.stats
+    assert s.bytes_in == len(stream) and s.frames == len(bodies)
+    print(f"\nfuzz: {len(stream)} bytes, {len(sent_valid)} valid frames all recovered, {mutated} mutated frames, "
+          f"{garbage_runs} garbage runs; {false_accepts} corrupted frames accepted "
+          f"(bound from the CRC: {expected:.2f}); drops {s.as_dict()}")
+
+
+def test_decoder_survives_every_single_byte_value_stream():
+    dec = P.Decoder()
+    for b in range(256):
+        dec.feed(bytes([b]) * 1000)
+        assert dec.buffered <= P.MAX_ENCODED
+    (f,) = dec.feed(P.encode(P.Ping(token=42), 1))
+    assert f.message.token == 42
+
+
+def test_random_frames_pass_the_crc_at_the_rate_of_a_16_bit_check():
+    """Well-formed frames (valid COBS, right version, type and length) with random payload
+    and CRC bytes: the CRC alone decides, and lets about 1 in 65 536 through."""
+    rng = np.random.default_rng(16)
+    n = 1_000_000
+    header = P.HEADER.pack(P.PROTOCOL_VERSION, P.Ping.TYPE, 0)
+    rand = rng.integers(0, 256, (n, P.Ping.LAYOUT.size + 2), dtype=np.uint8)
+    accepted = 0
+    for row in rand:
+        body = header + row.tobytes()
+        if P.parse_body(body) is not None:
+            accepted += 1
+    expected = n / 65536
+    print(f"\ncrc: {accepted} of {n} random well-formed frames accepted (2^-16 predicts {expected:.1f})")
+    assert expected - 5 * np.sqrt(expected) <= accepted <= expected + 5 * np.sqrt(expected)
