@@ -70,10 +70,14 @@ def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
                    help="TELEMETRY frames per second (default: the scenario's control rate)")
     g.add_argument("--firmware-rate", type=_positive("--firmware-rate"), metavar="HZ",
                    help="PID and encoder rate (default: the model's, 200 Hz)")
-    g.add_argument("--drop", type=_fraction("--drop"), default=0.0, metavar="F", help="drop this fraction of telemetry")
+    g.add_argument("--drop", type=_fraction("--drop"), default=0.0, metavar="F",
+                   help="drop this fraction of frames, each way (telemetry out, commands in)")
     g.add_argument("--corrupt", type=_fraction("--corrupt"), default=0.0, metavar="F",
-                   help="flip a bit in this fraction of telemetry frames")
-    g.add_argument("--latency-ms", type=float, default=0.0, metavar="MS", help="delay telemetry by MS")
+                   help="flip a bit in this fraction of frames, each way")
+    g.add_argument("--latency-ms", type=float, default=0.0, metavar="MS", help="delay every frame out by MS")
+    g.add_argument("--jitter-ms", type=float, default=0.0, metavar="MS",
+                   help="delay every frame out by a further 0..MS, in order")
+    g.add_argument("--garbage-at", type=float, metavar="S", help="send random bytes instead of frames from robot time S")
     g.add_argument("--silent-at", type=float, metavar="S", help="stop all output at robot time S")
     g.add_argument("--close-at", type=float, metavar="S", help="close the port and exit at robot time S")
     g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
@@ -142,7 +146,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     opts = EmulatorOptions(speed=args.speed, telemetry_rate_hz=args.telemetry_rate, firmware_rate_hz=args.firmware_rate,
                            watchdog_s=args.watchdog_ms / 1e3 if args.watchdog_ms else None, duration_s=args.duration,
                            drop=args.drop, corrupt=args.corrupt, latency_ms=args.latency_ms,
-                           silent_at_s=args.silent_at, close_at_s=args.close_at, seed=args.seed)
+                           jitter_ms=args.jitter_ms, silent_at_s=args.silent_at, close_at_s=args.close_at,
+                           garbage_at_s=args.garbage_at, seed=args.seed)
     try:
         emu = Emulator(scenario, opts, port=port)
     except ValueError as e:
@@ -150,15 +155,17 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     install_signal_handlers(emu)
     print(f"PORT {emu.port.path}", flush=True)
     injected = emu.run()
-    report = {"telemetry_sent": injected.telemetry_sent, "dropped": injected.dropped,
-              "corrupted": injected.corrupted, "overruns": injected.overruns,
-              "crc_failures": emu.counters.crc_failures, "stale_commands": emu.counters.stale,
-              "robot_time_s": emu.t}
+    from dataclasses import asdict
+
+    report = {**asdict(injected), "rx_crc_failures": emu.counters.crc_failures,
+              "rx_frames": emu.decoder.stats.frames, "rx_seq_gaps": emu.rx_seq.gaps,
+              "stale_commands": emu.counters.stale, "robot_time_s": emu.t}
     if args.json:
         print(json.dumps(report), flush=True)
     else:
+        short = {k: v for k, v in report.items() if not isinstance(v, list)}
         print("emulator: " + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
-                                       for k, v in report.items()), file=sys.stderr)
+                                       for k, v in short.items()), file=sys.stderr)
     return 0
 
 
@@ -167,11 +174,12 @@ def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
            "--seed", str(args.seed)]
     for s in args.set:
         cmd += ["--set", s]
-    for name in ("telemetry_rate", "firmware_rate", "silent_at", "close_at"):
+    cmd.append("--json")  # its report of what it injected, for the summary
+    for name in ("telemetry_rate", "firmware_rate", "silent_at", "close_at", "garbage_at"):
         v = getattr(args, name)
         if v is not None:
             cmd += [f"--{name.replace('_', '-')}", repr(v)]
-    for name in ("drop", "corrupt", "latency_ms"):
+    for name in ("drop", "corrupt", "latency_ms", "jitter_ms"):
         v = getattr(args, name)
         if v:
             cmd += [f"--{name.replace('_', '-')}", repr(v)]
@@ -184,19 +192,21 @@ def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     return proc, line.split(" ", 1)[1].strip()
 
 
-def _stop_emulator(proc: subprocess.Popen | None) -> None:
+def _stop_emulator(proc: subprocess.Popen | None) -> dict | None:
+    """Stop the emulator this host started; its JSON report of what it injected."""
     if proc is None:
-        return
+        return None
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    for f in (proc.stdout, proc.stderr):
-        if f is not None:
-            f.close()
+    try:
+        out, _ = proc.communicate(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    try:
+        return json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return None
 
 
 # -- hil ----------------------------------------------------------------------------------
@@ -237,7 +247,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
         o.abort()
         _stop_emulator(emu)
         raise
-    _stop_emulator(emu)
+    report = _stop_emulator(emu)
+    if report is not None:
+        link["emulator"] = report
     lines = [
         f"link: {link['frames_received']} frames in, {link['frames_sent']} out, {link['crc_failures']} CRC failures, "
         f"{link['seq_gaps']} lost (sequence gaps), {link['resyncs']} resyncs, {link['reconnects']} reconnects",

@@ -35,6 +35,7 @@ import math
 import os
 import select
 import signal
+import sys
 import time
 import tty
 from dataclasses import dataclass, field, replace
@@ -135,17 +136,29 @@ class EmulatorOptions:
     drop: float = 0.0
     corrupt: float = 0.0
     latency_ms: float = 0.0
+    jitter_ms: float = 0.0  # extra delay of each outgoing frame, uniform in [0, jitter]; order kept
     silent_at_s: float | None = None
     close_at_s: float | None = None
+    garbage_at_s: float | None = None  # from then on, random bytes instead of frames
     seed: int = 0
 
 
 @dataclass
 class Injected:
+    """What the fault options did, by sequence number, so a test can hold the host's
+    counts to them frame for frame. `out` is robot to host, `in` host to robot."""
+
     telemetry_sent: int = 0
+    frames_sent: int = 0
     dropped: int = 0
     corrupted: int = 0
     overruns: int = 0
+    dropped_out_seqs: list[int] = field(default_factory=list)
+    corrupted_out_seqs: list[int] = field(default_factory=list)
+    frames_in: int = 0
+    dropped_in: int = 0
+    corrupted_in: int = 0
+    garbage_bytes: int = 0
 
 
 @dataclass
@@ -188,12 +201,16 @@ class Emulator:
         self.port = port if port is not None else RawPort()
         self.decoder = P.Decoder()
         self.seq = P.SeqCounter()
+        self.rx_seq = P.SeqCounter()  # the host's frames: gaps are frames lost on the way in
         self.rng = np.random.default_rng(opt.seed)
         self.counters = _Counters()
         self.streaming = False
         self.last_cmd_seq: int | None = None
         self.armed_at_s: float | None = None
         self._delayed: list[tuple[float, bytes]] = []
+        self._in_buf = bytearray()
+        self._last_release = 0.0
+        self._was_armed = False
         self._stop = False
         self.t = 0.0
         self.port_gone_at: float | None = None
@@ -218,6 +235,7 @@ class Emulator:
                 break
             self._service_port(t)
             self.plant.tick(t)
+            self._log_transitions(t)
             if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
                 self._send_telemetry(t)
             self._flush_delayed()
@@ -238,6 +256,20 @@ class Emulator:
         self.port.close()
         return self.counters.injected
 
+    def _log_transitions(self, t: float) -> None:
+        """One stderr line when the motors arm or stop, and why: a robot's serial console."""
+        fw = self.firmware
+        if fw.armed != self._was_armed:
+            self._was_armed = fw.armed
+            if fw.armed:
+                why = "armed"
+            elif fw.watchdog_tripped:
+                last = fw.last_command_s if fw.last_command_s is not None else float("nan")
+                why = f"watchdog: motors stopped, last valid command at {last:.3f} s"
+            else:
+                why = "disarmed by the host"
+            print(f"emulator: t={t:.3f} s {why}", file=sys.stderr, flush=True)
+
     # input ---------------------------------------------------------------------------
 
     def _service_port(self, t: float) -> None:
@@ -254,10 +286,33 @@ class Emulator:
             return
         if not data:
             return
-        before = self.decoder.stats.crc_failures + self.decoder.stats.cobs_errors
+        if self.options.drop or self.options.corrupt:
+            data = self._fault_incoming(data)
+        st = self.decoder.stats
+        before = st.crc_failures + st.cobs_errors + st.bad_length + st.oversize
         for frame in self.decoder.feed(data):
             self._handle(frame, t)
-        self.counters.crc_failures += self.decoder.stats.crc_failures + self.decoder.stats.cobs_errors - before
+        self.counters.crc_failures += st.crc_failures + st.cobs_errors + st.bad_length + st.oversize - before
+
+    def _fault_incoming(self, data: bytes) -> bytes:
+        """The line from the host drops or garbles whole frames, as it does outgoing ones."""
+        self._in_buf += data
+        runs = self._in_buf.split(b"\x00")
+        self._in_buf = bytearray(runs.pop())  # the unfinished tail
+        out = bytearray()
+        inj, opt = self.counters.injected, self.options
+        for run in runs:
+            if not run:
+                continue
+            inj.frames_in += 1
+            if self.rng.random() < opt.drop:
+                inj.dropped_in += 1
+                continue
+            if self.rng.random() < opt.corrupt:
+                inj.corrupted_in += 1
+                run = _flip_nonzero(bytearray(run), self.rng)
+            out += b"\x00" + run + b"\x00"
+        return bytes(out)
 
     def _lost(self, t: float) -> None:
         self.port_gone_at = t
@@ -265,6 +320,7 @@ class Emulator:
             self._stop = True  # our own pty cannot vanish; a failure here is final
 
     def _handle(self, frame: P.Frame, t: float) -> None:
+        self.rx_seq.saw(frame.seq)
         m = frame.message
         if isinstance(m, P.Hello):
             self.streaming = True
@@ -309,10 +365,32 @@ class Emulator:
         s = self.options.silent_at_s
         return s is not None and self.t >= s
 
+    def _garbage(self) -> bool:
+        g = self.options.garbage_at_s
+        return g is not None and self.t >= g
+
     def _send(self, message: P.Message) -> None:
         if self._silent() or self.port_gone_at is not None:
             return
-        self._write(P.encode(message, self.seq.take()))
+        self._out(P.encode(message, self.seq.take()))
+
+    def _out(self, wire: bytes) -> None:
+        """Every frame out: garbage mode, then latency and jitter (order kept), then the port."""
+        if self._garbage():
+            junk = self.rng.integers(0, 256, len(wire), dtype=np.uint8).tobytes()
+            self.counters.injected.garbage_bytes += len(junk)
+            self._write(junk)
+            return
+        self.counters.injected.frames_sent += 1
+        opt = self.options
+        if opt.latency_ms > 0 or opt.jitter_ms > 0:
+            delay = (opt.latency_ms + opt.jitter_ms * self.rng.random()) * 1e-3
+            # a serial line delays, it does not reorder: never release before the last one
+            release = max(self._last_release, time.perf_counter() + delay)
+            self._last_release = release
+            self._delayed.append((release, wire))
+            return
+        self._write(wire)
 
     def _write(self, wire: bytes) -> None:
         try:
@@ -334,23 +412,20 @@ class Emulator:
             last_command_seq=self.last_cmd_seq or 0, status=status, crc_failures=c.crc_failures & 0xFFFF,
             overruns=c.overruns & 0xFFFF, stale_commands=c.stale & 0xFFFF,
         )
-        wire = P.encode(msg, self.seq.take())
+        seq = self.seq.take()
+        wire = P.encode(msg, seq)
         inj = c.injected
         inj.telemetry_sent += 1
         opt = self.options
         if opt.drop and self.rng.random() < opt.drop:
             inj.dropped += 1
+            inj.dropped_out_seqs.append(seq)
             return
         if opt.corrupt and self.rng.random() < opt.corrupt:
             inj.corrupted += 1
-            b = bytearray(wire)
-            i = int(self.rng.integers(1, len(b) - 1))  # inside the frame, not a delimiter
-            b[i] ^= 1 << int(self.rng.integers(0, 8))
-            wire = bytes(b)
-        if opt.latency_ms > 0:
-            self._delayed.append((time.perf_counter() + opt.latency_ms * 1e-3, wire))
-            return
-        self._write(wire)
+            inj.corrupted_out_seqs.append(seq)
+            wire = b"\x00" + _flip_nonzero(bytearray(wire[1:-1]), self.rng) + b"\x00"
+        self._out(wire)
 
     def _flush_delayed(self) -> None:
         if not self._delayed:
@@ -358,6 +433,18 @@ class Emulator:
         now = time.perf_counter()
         while self._delayed and self._delayed[0][0] <= now:
             self._write(self._delayed.pop(0)[1])
+
+
+def _flip_nonzero(b: bytearray, rng) -> bytes:
+    """Flip one bit of one byte, never making a 0x00: a garbled frame stays one frame,
+    so the receiver's count of rejected frames can be held to the count injected."""
+    i = int(rng.integers(0, len(b)))
+    for bit in rng.permutation(8):
+        v = b[i] ^ (1 << int(bit))
+        if v:
+            b[i] = v
+            break
+    return bytes(b)
 
 
 def _i32(n: int) -> int:

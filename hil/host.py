@@ -350,10 +350,17 @@ class Host:
             last_arm_sent = time.perf_counter()
         started = time.perf_counter()
         while True:
+            dropped_before = link.decoder.stats.bytes_dropped
             item = link.recv(timeout_s=opt.telemetry_timeout_s)
             if item is None:
-                cause = (f"the port went away ({link.error})" if link.error else
-                         f"no telemetry for {opt.telemetry_timeout_s * 1e3:.0f} ms")
+                junk = link.decoder.stats.bytes_dropped - dropped_before
+                if link.error:
+                    cause = f"the port went away ({link.error})"
+                elif junk:
+                    cause = (f"no valid frame for {opt.telemetry_timeout_s * 1e3:.0f} ms, only garbage "
+                             f"({junk} bytes dropped: wrong baud rate, or not this protocol?)")
+                else:
+                    cause = f"no telemetry for {opt.telemetry_timeout_s * 1e3:.0f} ms"
                 if not self._recover(cause):
                     raise LinkFailure(f"{cause} on {opt.port}")
                 link = self.link
@@ -479,5 +486,6 @@ class Host:
             "latency_ms_median": statistics.median(lat) if lat else None,
             "latency_ms_p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
             "late_warnings": self.late_warnings, "reconnects": self.reconnects,
+            "rx_seq_last": self.link.rx_seq.last_in,
             "control_rate_hz": self.core.control_rate_hz if self.core else None,
         }

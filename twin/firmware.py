@@ -135,6 +135,11 @@ class Firmware:
         return ul, ur
 
     @property
+    def last_command_s(self) -> float | None:
+        """When the last valid setpoint arrived (s), or None: what the watchdog counts from."""
+        return self._last_command_s
+
+    @property
     def status(self) -> int:
         """Status bits as the telemetry frame carries them."""
         return (

@@ -1,0 +1,201 @@
+"""Reliability: a soak over a faulty link, the link faults, interrupts, and numerical faults.
+
+Real processes and pseudo-terminals throughout; detection times are read from the
+session file's own timestamps (the last frame received against the error event).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil import protocol as P
+from hil.session import EVENT, RX, read_session
+from twin.cli import main
+
+TWIN = [sys.executable, "-m", "twin.cli"]
+
+
+def _json(out: str) -> dict:
+    return json.loads(out[out.index("{"):])
+
+
+def _start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([*TWIN, "emulate", *args, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    line = proc.stdout.readline()
+    assert line.startswith("PORT "), proc.stderr.read()
+    return proc, line.split()[1]
+
+
+def _finish(proc: subprocess.Popen) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=15)
+
+
+def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
+    base = ["hil", "hypotrochoid", "--duration", "60", "--speed", "10", "--json"]
+    assert main(base) == 0
+    clean = _json(capsys.readouterr().out)
+    assert main([*base, "--drop", "0.01", "--corrupt", "0.01", "--jitter-ms", "5", "--seed", "3"]) == 0
+    faulty = _json(capsys.readouterr().out)
+    link, emu = faulty["link"], faulty["link"]["emulator"]
+    # the run completes, and tracks within twice the clean link's error
+    assert faulty["duration_s"] == 60.0
+    for key in ("lateral_error_mean_last_20s_m", "path_error_mean_last_20s_m", "rho_final_m"):
+        assert faulty[key] <= 2 * clean[key], (key, faulty[key], clean[key])
+    # robot to host: every frame the emulator dropped or garbled (up to the last one the
+    # host saw) is a sequence gap at the host, and every garbled one a rejected frame
+    last = link["rx_seq_last"]
+    lost = sorted(s for s in emu["dropped_out_seqs"] + emu["corrupted_out_seqs"] if s <= last)
+    garbled = [s for s in emu["corrupted_out_seqs"] if s <= last]
+    assert len(lost) > 60 and len(garbled) > 30
+    assert link["seq_gaps"] == len(lost)
+    assert link["resyncs"] == len(garbled)
+    # host to robot: the same, counted by the emulator's own decoder
+    assert emu["rx_seq_gaps"] == emu["dropped_in"] + emu["corrupted_in"] > 30
+    assert emu["rx_crc_failures"] == emu["corrupted_in"]
+    print(f"\nsoak: robot->host {len(lost)} lost ({len(garbled)} garbled) injected, host counted {link['seq_gaps']} "
+          f"gaps and {link['resyncs']} rejected; host->robot {emu['dropped_in']} dropped + {emu['corrupted_in']} "
+          f"garbled injected, robot counted {emu['rx_seq_gaps']} gaps and {emu['rx_crc_failures']} rejected; "
+          f"lateral error mean last 20 s {faulty['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm "
+          f"(clean {clean['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm)")
+
+
+def _detection_s(session: Path) -> tuple[float, str]:
+    _, records, _ = read_session(session)
+    last_rx = max(t for k, t, _ in records if k == RX)
+    err = [(t, d) for k, t, d in records if k == EVENT and d["kind"] == "error"]
+    assert err, "no error event in the session"
+    return err[-1][0] - last_rx, err[-1][1]["text"]
+
+
+FAULTS = [
+    ("killed", [], "the port went away"),
+    ("port closed", ["--close-at", "3"], "the port went away"),
+    ("robot silent", ["--silent-at", "3"], "no telemetry for 250 ms"),
+    ("garbage", ["--garbage-at", "3"], "only garbage"),
+]
+
+
+@pytest.mark.parametrize("name, emu_args, words", FAULTS, ids=[f[0] for f in FAULTS])
+def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, emu_args, words):
+    session = tmp_path / "s.twinsession"
+    emu, port = _start_emulator("circle", "--speed", "2", *emu_args)
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        if name == "killed":
+            time.sleep(2.0)
+            emu.kill()
+        _, err = host.communicate(timeout=30)
+    finally:
+        if host.poll() is None:
+            host.kill()
+        _finish(emu)
+    assert host.returncode == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err and words in lines[0], err
+    took, text = _detection_s(session)
+    assert took <= 1.0, (name, took)
+    print(f"\nfault '{name}': detected {took * 1e3:.0f} ms after the last frame: {text}")
+    # the session replays everything up to the fault
+    r = subprocess.run([*TWIN, "replay", str(session), "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    m = _json(r.stdout)
+    assert m["replay"]["truncated"] is False
+    _, records, _ = read_session(session)
+    tel = [P.parse_body(d) for k, _, d in records if k == RX]
+    assert any(f is not None and isinstance(f.message, P.Telemetry) for f in tel)
+
+
+def test_a_silent_host_trips_the_robots_watchdog_within_its_period():
+    emu, port = _start_emulator("circle", "--speed", "1")
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
+        time.sleep(0.6)
+        host.kill()
+        host.wait(timeout=10)
+    finally:
+        if host.poll() is None:
+            host.kill()
+        _, err = _finish(emu)
+    lines = [ln for ln in err.splitlines() if "watchdog" in ln]
+    assert lines, err
+    # "emulator: t=3.215 s watchdog: motors stopped, last valid command at 3.010 s"
+    t_stop = float(lines[0].split("t=")[1].split()[0])
+    t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
+    assert 0.2 <= t_stop - t_last <= 0.2 + 0.005 + 1e-6, lines[0]
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupting_a_hil_run_commands_the_robot_to_zero_first(tmp_path, sig, code):
+    session = tmp_path / "s.twinsession"
+    emu, port = _start_emulator("circle", "--speed", "1")
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session),
+                             "--out", str(tmp_path / "o")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.5)
+        host.send_signal(sig)
+        _, err = host.communicate(timeout=15)
+        time.sleep(0.5)  # longer than the watchdog: had the host not stopped it, it would trip
+    finally:
+        if host.poll() is None:
+            host.kill()
+        _, emu_err = _finish(emu)
+    assert host.returncode == code, err
+    assert len(err.strip().splitlines()) == 1
+    assert "disarmed by the host" in emu_err and "watchdog" not in emu_err, emu_err
+    # the last frame the host sent is the stop: COMMAND(0, 0) without ENABLE
+    _, records, _ = read_session(session)
+    last_tx = [P.parse_body(d) for k, _, d in records if k == 3][-1]
+    assert isinstance(last_tx.message, P.Command) and last_tx.message.flags == 0
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_sigterm_mid_sim_leaves_no_complete_looking_files(tmp_path):
+    rrd, out = tmp_path / "h.rrd", tmp_path / "o"
+    # 600 s simulated: about 6 s of wall time, so the signal lands inside the run
+    p = subprocess.Popen([*TWIN, "sim", "hypotrochoid", "--duration", "600", "--rrd", str(rrd), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)  # past start-up, inside the run
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 143, err
+    assert "terminated" in err and len(err.strip().splitlines()) == 1
+    assert not rrd.exists() and not (out / "metrics.json").exists() and not (out / "timeseries.csv").exists()
+    assert (tmp_path / "h.partial.rrd").exists()
+
+
+@pytest.mark.parametrize("scenario, override, diverges", [
+    ("circle", "timing.physics_timestep_s=0.005", False),  # implicitfast holds at 5 ms
+    ("circle", "controller.K1=1e9", False),  # saturation bounds the law
+    ("circle", "firmware.kp=1e6", False),  # the duty saturates at +-1
+    ("shove", "disturbances.0.force_n=[1e12, 0.0]", True),
+])
+def test_numerical_faults_are_reported_with_their_time_or_stay_bounded(tmp_path, capsys, scenario, override,
+                                                                      diverges):
+    out = tmp_path / "o"
+    rc = main(["sim", scenario, "--duration", "10", "--set", override, "--out", str(out), "--json"])
+    assert (rc == 2) == diverges
+    captured = capsys.readouterr()
+    if rc == 0:
+        # saturation keeps an absurd gain bounded: finite numbers, no NaN written
+        m = json.loads(captured.out)
+        assert all(v is None or abs(v) < 1e6 for v in (m["V_max"], m["max_abs_v1_m_s"], m["max_abs_omega1_rad_s"]))
+        assert "nan" not in (out / "timeseries.csv").read_text().lower()
+    else:
+        assert rc == 2
+        line = captured.err.strip().splitlines()
+        assert len(line) == 1 and "diverged at t = 3.005 s" in line[0], line
+        assert not (out / "metrics.json").exists()
