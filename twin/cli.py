@@ -147,6 +147,8 @@ def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs
     typo costs no run time."""
     from .outputs import prepare_out_dir
 
+    if not (math.isfinite(args.display_rate) and args.display_rate > 0):
+        raise ScenarioError(f"--display-rate must be > 0 Hz, got {args.display_rate:g}")
     o = RunOutputs()
     o.out = prepare_out_dir(args.out) if args.out else None
     if args.plot:
@@ -316,7 +318,10 @@ def _on_sigterm(signum, frame):
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # a usage error (its one line is printed) or --help
+        return e.code if isinstance(e.code, int) else 2
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
