@@ -40,9 +40,10 @@ class LyapunovParams:
     hold_band_rad: float = 0.3
 
     def __post_init__(self) -> None:
+        # K1 and K2 may be arrays, one per robot of a batch
         for name in ("K1", "K2", "v1_max_m_s", "omega1_max_rad_s"):
             value = getattr(self, name)
-            if not value > 0:
+            if not np.all(np.asarray(value) > 0):
                 raise ValueError(f"{name} must be > 0, got {value}")
 
 

@@ -42,8 +42,9 @@ class PIDParams:
     derivative_filter_n: float = 10.0
 
     def __post_init__(self) -> None:
+        # gains may be arrays, one per robot of a batch
         for name in ("kp", "ki", "kd"):
-            if getattr(self, name) < 0:
+            if np.any(np.asarray(getattr(self, name)) < 0):
                 raise ValueError(f"PID gain {name} must be >= 0, got {getattr(self, name)}")
         if not self.dt_s > 0:
             raise ValueError(f"PID dt_s must be > 0, got {self.dt_s}")
@@ -61,8 +62,8 @@ def pid_step(error, state: PIDState, p: PIDParams):
     """One PID update. Returns (u, new_state); u is saturated to [u_min, u_max]."""
     if type(error) is float:
         return _pid_step_float(error, state, p)
-    if p.kd > 0.0:
-        tf = p.kd / (max(p.kp, 1e-12) * p.derivative_filter_n)
+    if np.any(p.kd > 0.0):
+        tf = p.kd / (np.maximum(p.kp, 1e-12) * p.derivative_filter_n)
         d = (tf * state.derivative + p.kd * (error - state.prev_error)) / (tf + p.dt_s)
     else:
         d = 0.0 * error

@@ -92,6 +92,35 @@ def time_sim(duration_s: float | None, reps: int, *, rrd: bool) -> list[float]:
     return out
 
 
+def time_batch(n: int, duration_s: float, reps: int) -> tuple[list[float], list[float]]:
+    """n robots of the scenario for duration_s: `twin.batch.BatchRun` whole (firmware,
+    law, metrics), and `mujoco.batch` alone stepping the same robots under constant
+    controls. Wall times, each after a warm-up."""
+    import mujoco.batch
+
+    from twin.batch import BatchRun
+
+    sc = _scenario(duration_s)
+    twin_runs, raw_runs = [], []
+    for i in range(reps + 1):
+        t = time.perf_counter()
+        BatchRun(sc, n=n).run()
+        if i:
+            twin_runs.append(time.perf_counter() - t)
+        run = BatchRun(sc, n=n)
+        r = run.robot
+        b = mujoco.batch.Batch(r.model, nsim=n, nthread=min(run.nthread, n))
+        b.reset(keyframe=np.full(n, r.home_key))
+        ctrl = b.bind("ctrl")
+        ctrl[:, r.left.actuator] = 4.0
+        ctrl[:, r.right.actuator] = 5.0
+        t = time.perf_counter()
+        b.step(nstep=round(duration_s / r.model.opt.timestep))
+        if i:
+            raw_runs.append(time.perf_counter() - t)
+    return twin_runs, raw_runs
+
+
 def time_hil(robot_s: float) -> dict[str, Any]:
     from hil.host import Host, HostOptions
 
@@ -163,6 +192,9 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     rrd = time_sim(duration, reps, rrd=True)
     say("twin hil against twin emulate at 1 kHz")
     hil = time_hil(2.0 if quick else 10.0)
+    say("64 robots in one batch")
+    batch_n, batch_duration = 64, (2.0 if quick else 10.0)
+    batch, batch_raw = time_batch(batch_n, batch_duration, reps)
     say("peak memory")
     rss = peak_rss_mb(rrd=False, duration_s=duration)
     rss_rrd = peak_rss_mb(rrd=True, duration_s=duration)
@@ -184,7 +216,11 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
         "hil_frames_lost": hil["frames_lost"],
         "peak_rss_mb": rss,
         "peak_rss_rrd_mb": rss_rrd,
-        "details": {"raw": _stats(raw), "sim": _stats(sim), "rrd": _stats(rrd), "hil": hil},
+        "batch_robot_s_per_s": batch_n * batch_duration / statistics.median(batch),
+        "batch_over_raw": statistics.median(batch_raw) / statistics.median(batch),
+        "details": {"raw": _stats(raw), "sim": _stats(sim), "rrd": _stats(rrd), "hil": hil,
+                    "batch": {**_stats(batch), "robots": batch_n, "simulated_s": batch_duration},
+                    "batch_raw": _stats(batch_raw)},
         "scenario": SCENARIO,
         "quick": quick,
         "simulated_s": info["duration_s"],
@@ -196,7 +232,7 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     }
 
 
-TARGETS = {"sim_over_raw": 1.3, "rrd_overhead": 0.20, "hil_latency_p99_ms": 1.0, "hil_frames_lost": 0,
+TARGETS = {"batch_over_raw": 0.8, "sim_over_raw": 1.3, "rrd_overhead": 0.20, "hil_latency_p99_ms": 1.0, "hil_frames_lost": 0,
            "peak_rss_mb": 150.0, "peak_rss_rrd_mb": 300.0}
 
 
@@ -215,6 +251,8 @@ def format_table(f: dict[str, Any]) -> str:
         ("hil: 1 kHz telemetry over a pty", f"median {f['hil_latency_median_ms']:.3f} ms, "
                                             f"p99 {f['hil_latency_p99_ms']:.3f} ms",
          f"{f['hil_frames_lost']} frames lost (target: p99 <= 1 ms, 0 lost)"),
+        ("batch: 64 robots, twin.batch", f"{f['batch_robot_s_per_s']:.0f} robot-s per s",
+         f"{f['batch_over_raw']:.2f} of mujoco.batch alone (target >= 0.8)"),
         ("peak RSS, sim", f"{f['peak_rss_mb']:.0f} MB", "target <= 150 MB"),
         ("peak RSS, sim+rrd", f"{f['peak_rss_rrd_mb']:.0f} MB", "target <= 300 MB"),
     ]

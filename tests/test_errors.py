@@ -46,7 +46,7 @@ ROWS = _rows()
 
 def test_the_table_covers_every_command():
     commands = {shlex.split(c)[0] for c, _ in ROWS}
-    assert {"sim", "hil", "emulate", "replay", "bench"} <= commands
+    assert {"sim", "hil", "emulate", "replay", "bench", "tune", "sweep"} <= commands
     assert len(ROWS) >= 35
 
 

@@ -203,6 +203,123 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _runner(args: argparse.Namespace):
+    import os
+
+    from .many import Runner, ScenarioRef
+
+    overrides = list(args.set)
+    if args.duration is not None:
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise ScenarioError(f"--duration must be > 0 s, got {args.duration:g}")
+        overrides.append(f"duration_s={args.duration!r}")
+    toml = None
+    if args.scenario.endswith(".toml") and os.path.isfile(args.scenario):
+        run_scenario(args.scenario, overrides, duration=None)  # includes resolve from the file's own folder
+    ref = ScenarioRef(args.scenario, tuple(overrides), toml)
+    return Runner(ref, backend=args.backend, address=args.address, chunk=args.chunk)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    import json
+
+    from .many import tune, tuned_toml
+
+    names = tuple(n.strip() for n in args.params.split(",") if n.strip())
+    if args.save:
+        from pathlib import Path
+
+        save = Path(args.save)
+        if save.suffix != ".toml" or save.is_dir():
+            raise ScenarioError(f"--save: the file name must end in .toml, got '{save}'")
+    runner = _runner(args)
+    try:
+        def progress(gen: int, used: int, best: float) -> None:
+            if not args.json:
+                print(f"  generation {gen}: {used} evaluated, best objective {best:.6g}", file=sys.stderr)
+
+        result = tune(runner, names=names, budget=args.budget, objective=args.objective, seed=args.seed,
+                      popsize=args.popsize, progress=progress)
+    finally:
+        runner.close()
+    if args.save:
+        from .outputs import atomic_write
+
+        include = args.scenario if not args.scenario.endswith(".toml") else str(Path(args.scenario).resolve())
+        text = tuned_toml(result, include=include, command="twin " + " ".join(sys.argv[1:]))
+        atomic_write(save, lambda f: f.write(text))
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    b, base = result["best"], result["baseline"]
+    rows = [("", "starting gains", "best")]
+    for k in b["params"]:
+        rows.append((k, f"{base['params'][k]:.4g}", f"{b['params'][k]:.4g}"))
+    rows += [
+        (f"objective ({result['objective']})", f"{base['objective']:.5g}", f"{b['objective']:.5g}"),
+        ("integral of abs(X2) (m s)", f"{base['x2_integral_m_s']:.4g}", f"{b['x2_integral_m_s']:.4g}"),
+    ]
+    for thr in base["converged_at_s"]:
+        rows.append((f"on the path within {float(thr) * 100:g} cm from",
+                     _fmt(base["converged_at_s"][thr], " s"), _fmt(b["converged_at_s"][thr], " s")))
+    rows += [
+        ("abs(X2) mean of last 20 s", _fmt(base["lateral_error_mean_last_20s_m"] * 1e3, " mm"),
+         _fmt(b["lateral_error_mean_last_20s_m"] * 1e3, " mm")),
+        ("saturated", _fmt(100 * base["saturated_fraction"], " %"), _fmt(100 * b["saturated_fraction"], " %")),
+        ("max wheel speed", _fmt(base["max_wheel_speed_rad_s"], " rad/s"), _fmt(b["max_wheel_speed_rad_s"], " rad/s")),
+    ]
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    print("\n".join(f"  {a:<{w[0]}}  {c:>{w[1]}}  {d:>{w[2]}}" for a, c, d in rows))
+    print(f"  {result['evaluations']} evaluations in {result['generations']} generations"
+          + (f"; wrote {args.save}" if args.save else ""))
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import csv
+    import json
+
+    from .many import SWEEP_METRICS, parse_vary, sweep
+
+    vary = parse_vary(args.vary)
+    out = None
+    if args.out:
+        from .outputs import prepare_out_dir
+
+        out = prepare_out_dir(args.out)
+    runner = _runner(args)
+    try:
+        result = sweep(runner, vary, samples=args.samples, seed=args.seed)
+    finally:
+        runner.close()
+    if out is not None:
+        from .outputs import atomic_write
+
+        def write_csv(f):
+            w = csv.writer(f)
+            names = list(vary)
+            w.writerow([*names, *SWEEP_METRICS])
+            for r in result["rows"]:
+                w.writerow([repr(r["params"][n]) for n in names] + [repr(r[m]) for m in SWEEP_METRICS])
+
+        atomic_write(out / "sweep.csv", write_csv)
+        atomic_write(out / "summary.json", lambda f: f.write(json.dumps(
+            {k: v for k, v in result.items() if k != "rows"}, indent=2) + "\n"))
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=2))
+        return 0
+    rows = [("metric", "median", "p05", "p95")]
+    for name, d in result["metrics"].items():
+        rows.append((name, *(("n/a" if d[q] is None else f"{d[q]:.4g}") for q in ("median", "p05", "p95"))))
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    print(f"  {result['samples']} samples (seed {result['seed']}), varying "
+          + ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in vary.items()))
+    print("\n".join(f"  {a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}  {d:>{w[3]}}" for a, b, c, d in rows))
+    print(f"  converged (path error < 5 cm): {100 * result['converged_fraction']:.0f} % of the runs"
+          + (f"; wrote {out / 'sweep.csv'}" if out else ""))
+    return 0
+
+
 def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list[tuple[str, str, str, bool]]:
     """Each claim of the paper as (claim, paper's figure, twin's figure, holds?)."""
     import numpy as np
@@ -299,6 +416,35 @@ def build_parser() -> argparse.ArgumentParser:
     pp = sub.add_parser("paper", help="run the paper's two experiments and print paper versus twin")
     pp.add_argument("--out", metavar="DIR", help="write each run's files under DIR/<experiment>/")
     pp.set_defaults(func=cmd_paper)
+
+    def many_args(q: argparse.ArgumentParser) -> None:
+        q.add_argument("scenario", help="a built-in scenario or a .toml file (no disturbances)")
+        q.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
+        q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+        q.add_argument("--backend", default="local", choices=("local", "ray"),
+                       help="run the batches here, or as Ray tasks (the ray extra)")
+        q.add_argument("--address", metavar="ADDR", help="Ray cluster address (default: a local cluster)")
+        q.add_argument("--chunk", type=int, default=64, metavar="N", help="robots per batch (default 64)")
+        q.add_argument("--seed", type=int, default=1, help="random seed")
+        q.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    t = sub.add_parser("tune", help="find gains that minimise an objective, a CMA-ES generation per batch")
+    many_args(t)
+    t.add_argument("--params", default="K1,K2", help="gains to tune, from K1,K2,kp,ki (default K1,K2)")
+    t.add_argument("--budget", type=int, default=48, metavar="N", help="evaluations (robots simulated), default 48")
+    t.add_argument("--objective", default="iae_x2", help="iae_x2 (default) or converged_at")
+    t.add_argument("--popsize", type=int, metavar="N", help="CMA-ES population (default: its own, 6 for two gains)")
+    t.add_argument("--save", metavar="FILE.toml", help="write the best gains as a scenario file to run or include")
+    t.set_defaults(func=cmd_tune)
+
+    w = sub.add_parser("sweep", help="Monte Carlo over model perturbations and initial poses")
+    many_args(w)
+    w.add_argument("--vary", action="append", default=[], metavar="NAME=LOW:HIGH",
+                   help="a parameter and its range (repeatable): K1, K2, kp, ki, x0_m, y0_m, theta0_rad, "
+                        "chassis_mass_kg, wheel_friction, motor_resistance_ohm, encoder_cpr")
+    w.add_argument("--samples", type=int, default=64, metavar="N", help="number of runs (default 64)")
+    w.add_argument("--out", metavar="DIR", help="write sweep.csv (one row per run) and summary.json here")
+    w.set_defaults(func=cmd_sweep)
     # the HIL commands (emulate, hil, replay) live in the hil package, which builds on
     # twin; loading them here is the CLI's one reach into it
     from hil.cli import register

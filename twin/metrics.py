@@ -48,7 +48,25 @@ def reference_polyline(trajectory, horizon_s: float) -> np.ndarray:
     return np.column_stack([np.broadcast_to(x, t.shape), np.broadcast_to(y, t.shape)])
 
 
-def path_error(points: np.ndarray, poly: np.ndarray, *, tree: cKDTree | None = None) -> np.ndarray:
+def _tree(poly: np.ndarray) -> cKDTree:
+    # neither shrinking the nodes to the data nor balancing by median: twice as fast to
+    # query here (64 000 points against the hypotrochoid's 11 000 vertices: 0.056 s
+    # against 0.117 s), for a tree that is built once per curve
+    return cKDTree(poly, compact_nodes=False, balanced_tree=False)
+
+
+def reference_curve(trajectory, horizon_s: float) -> tuple[np.ndarray, cKDTree]:
+    """reference_polyline and its KD-tree, kept on the trajectory (a cache, like its
+    unwrap grid): a batch computes the metrics of many robots on one curve."""
+    cache = trajectory.__dict__.setdefault("_curve_cache", {})
+    key = float(trajectory.period_s or horizon_s)
+    if key not in cache:
+        poly = reference_polyline(trajectory, horizon_s)
+        cache[key] = (poly, _tree(poly))
+    return cache[key]
+
+
+def path_error(points: np.ndarray, poly: np.ndarray, *, tree: cKDTree | None = None, workers: int = 1) -> np.ndarray:
     """Distance (m) from each point (n, 2) to the polyline (m, 2).
 
     The nearest vertex comes from a KD-tree (scipy's cKDTree: O(log m) a query where a
@@ -57,8 +75,8 @@ def path_error(points: np.ndarray, poly: np.ndarray, *, tree: cKDTree | None = N
     `tree` of `poly` to reuse it across calls (live logging queries a run in slices).
     """
     if tree is None:
-        tree = cKDTree(poly)
-    _, idx = tree.query(points)
+        tree = _tree(poly)
+    _, idx = tree.query(points, workers=workers)
     best = np.full(len(points), np.inf)
     for a_off, b_off in ((-1, 0), (0, 1)):
         ia = np.clip(idx + a_off, 0, len(poly) - 1)
@@ -109,9 +127,11 @@ def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
     t = log["t"][:n]
     fill_truth_errors(sim, 0, n)
     X1, X2 = log["X1"][:n], log["X2"][:n]
-    poly = reference_polyline(sc.trajectory, sc.duration_s)
-    perr = path_error(np.column_stack([log["x"][:n], log["y"][:n]]), poly)
-    log["path_error"][:n] = perr
+    perr = log["path_error"][:n]
+    if np.isnan(perr).any():  # not already filled (by a live sink, or a batch in one query)
+        poly, tree = reference_curve(sc.trajectory, sc.duration_s)
+        perr = path_error(np.column_stack([log["x"][:n], log["y"][:n]]), poly, tree=tree)
+        log["path_error"][:n] = perr
     rho = log["rho"][:n]
     lat = np.abs(X2)
     end = t[-1] if n else 0.0

@@ -45,10 +45,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun_loader_mjcf
-from scipy.spatial import cKDTree
 
 from .errors import SinkError
-from .metrics import fill_truth_errors, path_error, reference_polyline
+from .metrics import fill_truth_errors, path_error, reference_curve
 
 if TYPE_CHECKING:
     from .sim import Result, Simulation
@@ -423,8 +422,8 @@ class RerunSink:
         for group, leaf, _, name, color in self._series():
             rec.log(series_path(group, leaf, p), rr.SeriesLines(names=name, colors=[color]), static=True)
         self._log_floor(sim)
-        poly = reference_polyline(sc.trajectory, sc.duration_s)
-        self._poly, self._tree = poly, cKDTree(poly)
+        poly, tree = reference_curve(sc.trajectory, sc.duration_s)
+        self._poly, self._tree = poly, tree
         lift = 0.002  # above the floor quad so the viewer does not z-fight the two
         rec.log(p.reference_path, rr.LineStrips3D([np.column_stack([poly, np.full(len(poly), lift)])],
                                                   colors=[_GREEN], radii=[0.003]), static=True)

@@ -304,8 +304,22 @@ def _settable() -> list[str]:
     return keys
 
 
-def load_raw(name_or_file: str) -> dict[str, Any]:
-    """The scenario as nested dicts: a built-in by name, or a TOML file by path."""
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """top over base: tables merge key by key, anything else (arrays included) replaces;
+    so does `trajectory`, since one curve's parameters mean nothing to another."""
+    out = dict(base)
+    for k, v in top.items():
+        merge = isinstance(v, dict) and isinstance(out.get(k), dict) and k != "trajectory"
+        out[k] = _merge(out[k], v) if merge else v
+    return out
+
+
+def load_raw(name_or_file: str, *, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The scenario as nested dicts: a built-in by name, or a TOML file by path.
+
+    A file may start from others: `include = "hypotrochoid"` or `include = ["base.toml",
+    "tuned_gains.toml"]` (built-in names, or paths relative to the including file), merged
+    in order, the including file's own keys last. `twin tune --save` writes such a file."""
     if name_or_file in BUILTIN:
         return copy.deepcopy(BUILTIN[name_or_file])
     path = Path(name_or_file)
@@ -324,6 +338,18 @@ def load_raw(name_or_file: str) -> dict[str, Any]:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"malformed TOML in {path}: {e}") from None
+    inc = raw.pop("include", [])
+    if isinstance(inc, str):
+        inc = [inc]
+    if not isinstance(inc, list) or not all(isinstance(i, str) for i in inc):
+        raise ScenarioError(f"'include' in {path} must be a name or a list of names and paths, got {inc!r}")
+    base: dict[str, Any] = {}
+    for item in inc:
+        target = item if item in BUILTIN else str(path.parent / item)
+        if target in _seen or target == str(path):
+            raise ScenarioError(f"{path} includes itself through '{item}'")
+        base = _merge(base, load_raw(target, _seen=(*_seen, str(path))))
+    raw = _merge(base, raw)
     raw.setdefault("name", path.stem)
     return raw
 

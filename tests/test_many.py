@@ -1,0 +1,107 @@
+"""Many twins: a batch equals single runs, tuning beats the paper's gains, sweeps repeat."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+from twin.batch import BatchRun
+from twin.cli import main
+from twin.scenario import load_scenario
+from twin.sim import Simulation
+
+
+def test_one_robot_of_a_batch_is_twin_sim():
+    sc = load_scenario("hypotrochoid", ["duration_s=20.0"])
+    single = Simulation(sc).run()
+    other = Simulation(load_scenario("hypotrochoid", ["duration_s=20.0", "controller.K1=0.3",
+                                                      "initial_pose.x_m=0.05"])).run()
+    batch = BatchRun(sc, {"K1": [0.1, 0.3, 0.2], "x0_m": [0.0, 0.05, -0.05]}).run()
+    for col in ("x", "y", "theta", "x_odom", "X2", "wL_cmd", "wR_meas", "duty_L", "volt_R", "current_L"):
+        assert np.allclose(batch.log[col][:, 0], single.log[col], rtol=0, atol=1e-12), col
+        assert np.allclose(batch.log[col][:, 1], other.log[col], rtol=0, atol=1e-12), col
+    for key in ("lateral_error_final_m", "path_error_mean_last_20s_m", "converged_at_s", "max_wheel_speed_rad_s"):
+        assert batch.metrics[0][key] == pytest.approx(single.metrics[key], abs=1e-12)
+        assert batch.metrics[1][key] == pytest.approx(other.metrics[key], abs=1e-12)
+
+
+def test_model_perturbations_reach_each_robot():
+    sc = load_scenario("circle", ["duration_s=8.0"])
+    res = BatchRun(sc, {"chassis_mass_kg": [1.12, 4.0, 1.12, 1.12, 1.12],
+                        "wheel_friction": [1.0, 1.0, 0.005, 1.0, 1.0],
+                        "motor_resistance_ohm": [4.045, 4.045, 4.045, 8.0, 4.045],
+                        "encoder_cpr": [6400, 6400, 6400, 6400, 500]}).run()
+    xy = np.column_stack([res.log["x"][-1], res.log["y"][-1]])
+    # the physics is deterministic, so a micron apart is a different robot
+    gaps = np.hypot(*(xy[1:] - xy[0]).T)
+    assert np.all(gaps > 1e-6), gaps
+    same = BatchRun(sc, {"chassis_mass_kg": [1.12, 1.12]}).run()
+    assert np.array_equal(same.log["x"][:, 0], same.log["x"][:, 1])
+    coarse = res.log["wL_meas"][:, 4]
+    step = 2 * np.pi / 500 * 200  # one count per 5 ms tick
+    assert np.allclose(np.round(coarse / step), coarse / step)  # measured speed in whole counts
+
+
+def _run_json(capsys, argv):
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    return json.loads(out[out.index("{"):])
+
+
+def test_tune_beats_the_papers_gains_and_saves_a_runnable_file(tmp_path, capsys):
+    saved = tmp_path / "tuned.toml"
+    r = _run_json(capsys, ["tune", "hypotrochoid", "--duration", "30", "--budget", "12", "--json",
+                           "--save", str(saved)])
+    assert r["baseline"]["params"] == {"K1": 0.1, "K2": 2.5}
+    assert r["best"]["objective"] < r["baseline"]["objective"]
+    assert "0.05" in r["best"]["converged_at_s"] and r["evaluations"] == 13
+    # the saved file runs as a scenario, with the tuned gains
+    m = _run_json(capsys, ["sim", str(saved), "--duration", "30", "--json"])
+    assert m["gains"]["K1"] == pytest.approx(r["best"]["params"]["K1"])
+    # and another scenario can include it
+    other = tmp_path / "mine.toml"
+    other.write_text(f'include = "{saved.name}"\nname = "mine"\n[trajectory]\nkind = "circle"\n')
+    m2 = _run_json(capsys, ["sim", str(other), "--duration", "2", "--json"])
+    assert m2["trajectory"] == "circle" and m2["gains"]["K2"] == pytest.approx(r["best"]["params"]["K2"])
+
+
+SWEEP = ["sweep", "circle", "--duration", "6", "--vary", "chassis_mass_kg=0.9:1.5", "--vary", "theta0_rad=-0.3:0.3",
+         "--samples", "8", "--chunk", "4", "--seed", "5", "--json"]
+
+
+def test_sweep_is_reproducible_and_writes_its_table(tmp_path, capsys):
+    a = _run_json(capsys, SWEEP)
+    b = _run_json(capsys, [*SWEEP, "--out", str(tmp_path / "o")])
+    assert a == b and a["samples"] == 8 and 0.0 <= a["converged_fraction"] <= 1.0
+    for name, d in a["metrics"].items():
+        if d["median"] is not None:
+            assert d["p05"] <= d["median"] <= d["p95"], name
+    rows = (tmp_path / "o" / "sweep.csv").read_text().splitlines()
+    assert len(rows) == 9 and rows[0].startswith("chassis_mass_kg,theta0_rad,")
+    c = _run_json(capsys, [*SWEEP[:-3], "--seed", "6", "--json"])
+    assert c != a  # another seed, other samples
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                    reason="the ray extra is not installed (pip install '.[ray]'; CI installs it)")
+def test_sweep_on_a_local_ray_cluster_matches_the_local_backend(capsys):
+    local = _run_json(capsys, SWEEP)
+    on_ray = _run_json(capsys, [*SWEEP, "--backend", "ray"])
+    assert on_ray == local
+
+
+@pytest.mark.parametrize("args, words", [
+    (["sweep", "circle", "--vary", "mass=1:2"], "unknown parameter 'mass'"),
+    (["sweep", "circle", "--vary", "chassis_mass_kg=2:1"], "need low <= high"),
+    (["sweep", "circle"], "at least one --vary"),
+    (["tune", "circle", "--params", "K1,Kx"], "'Kx' cannot be tuned"),
+    (["tune", "circle", "--objective", "speed"], "unknown objective 'speed'"),
+    (["tune", "lissajous"], "without disturbances"),
+])
+def test_bad_tune_and_sweep_input_is_one_line(capsys, args, words):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err

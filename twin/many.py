@@ -1,0 +1,296 @@
+"""Many twins at once: gain tuning (CMA-ES) and Monte Carlo sweeps, on batches, local or on Ray.
+
+    runner = Runner(ScenarioRef("hypotrochoid", ["duration_s=60.0"]), backend="local")
+    best = tune(runner, names=("K1", "K2"), budget=48)
+    table = sweep(runner, {"chassis_mass_kg": (0.9, 1.5)}, samples=200, seed=1)
+
+Work is cut into chunks of at most `chunk` robots; each chunk is one `twin.batch.BatchRun`
+(one `mujoco.batch.Batch`), run in this process (`local`) or as one Ray task (`ray`,
+the optional `ray` extra: `ray.init(address=...)` for a cluster, a local cluster when no
+address is given). The chunks are the same on both backends, and a robot's numbers do
+not depend on which process ran its chunk, so a seeded sweep gives the same table on
+both (a test holds it).
+
+Tuning uses CMA-ES (the `cma` package) on the logarithms of the gains: the gains are
+positive and matter by ratio, and CMA-ES needs no gradient, copes with the noise that
+encoder quantization puts in the objective, and evaluates a whole generation at once,
+which is one batch. Objectives (`OBJECTIVES`):
+- `iae_x2`: the integral of |X2| over the run (m s), plus 0.5 m s per unit of the
+  fraction of time spent saturated, so that gains buying tracking with a saturated
+  motor do not win;
+- `converged_at`: the time (s) from which the path error stays under 5 cm, or twice
+  the duration when it never does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .batch import PARAMS, BatchRun
+from .errors import ScenarioError
+from .scenario import Scenario, load_scenario
+
+SATURATION_WEIGHT_M_S = 0.5
+
+
+@dataclass(frozen=True)
+class ScenarioRef:
+    """A scenario as a source and overrides, rebuilt where it runs (a Ray worker too)."""
+
+    source: str
+    overrides: tuple[str, ...] = ()
+    toml: str | None = None  # the file's text, for workers that do not share its folder
+
+    def load(self) -> Scenario:
+        if self.toml is None:
+            return load_scenario(self.source, list(self.overrides))
+        import tempfile
+        from pathlib import Path
+
+        with tempfile.TemporaryDirectory() as d:
+            f = Path(d) / Path(self.source).name
+            f.write_text(self.toml)
+            return load_scenario(str(f), list(self.overrides))
+
+
+def _x2_integral(log: dict[str, np.ndarray], i: int, dt: float) -> float:
+    return float(np.sum(np.abs(log["X2"][:, i])) * dt)
+
+
+def objective_iae_x2(metrics: dict[str, Any], log, i: int, dt: float) -> float:
+    return _x2_integral(log, i, dt) + SATURATION_WEIGHT_M_S * metrics["saturated_fraction"]
+
+
+def objective_converged_at(metrics: dict[str, Any], log, i: int, dt: float) -> float:
+    c = metrics["converged_at_s"]["0.05"]
+    return 2.0 * metrics["duration_s"] if c is None else float(c)
+
+
+OBJECTIVES: dict[str, Callable] = {"iae_x2": objective_iae_x2, "converged_at": objective_converged_at}
+
+
+def _run_chunk(ref: ScenarioRef, params: dict[str, list[float]], objective: str | None, nthread: int) -> list[dict]:
+    """One batch: per robot, its metrics (and its objective when asked). Runs anywhere."""
+    sc = ref.load()
+    res = BatchRun(sc, {k: np.asarray(v) for k, v in params.items()}, nthread=nthread).run()
+    for m in res.metrics:
+        m.pop("wall_time_s", None)
+        m.pop("real_time_factor", None)
+    dt = 1.0 / (sc.control_rate_hz or 100.0)
+    out = []
+    for i, m in enumerate(res.metrics):
+        row = {"metrics": m, "params": {k: float(v[i]) for k, v in res.params.items()}}
+        row["x2_integral_m_s"] = _x2_integral(res.log, i, dt)
+        if objective is not None:
+            row["objective"] = OBJECTIVES[objective](m, res.log, i, dt)
+        out.append(row)
+    return out
+
+
+@dataclass
+class Runner:
+    """Where chunks run. `backend`: "local" (this process) or "ray"."""
+
+    ref: ScenarioRef
+    backend: str = "local"
+    address: str | None = None
+    chunk: int = 64
+    nthread: int = 0
+    evaluations: int = 0
+    _ray: Any = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("local", "ray"):
+            raise ScenarioError(f"--backend must be local or ray, got '{self.backend}'")
+        if self.chunk < 1:
+            raise ScenarioError(f"--chunk must be >= 1, got {self.chunk}")
+        if self.backend == "ray":
+            try:
+                import ray
+            except ImportError:
+                raise ScenarioError("--backend ray needs the ray extra: pip install 'diffbot-twin[ray]'") from None
+            if not ray.is_initialized():
+                try:
+                    ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
+                             configure_logging=False)
+                except (ConnectionError, RuntimeError, ValueError) as e:
+                    raise ScenarioError(f"cannot reach the Ray cluster at {self.address or 'a new local one'}: "
+                                        f"{str(e).splitlines()[0]}") from None
+            self._ray = ray
+        self.scenario = self.ref.load()  # checks it here, before any work is sent
+
+    def run(self, params: dict[str, np.ndarray], objective: str | None = None) -> list[dict]:
+        n = len(next(iter(params.values()))) if params else 1
+        starts = list(range(0, n, self.chunk))
+        chunks = [{k: [float(x) for x in np.asarray(v)[s:s + self.chunk]] for k, v in params.items()} for s in starts]
+        self.evaluations += n
+        if self.backend == "local":
+            return [row for c in chunks for row in _run_chunk(self.ref, c, objective, self.nthread)]
+        remote = self._ray.remote(num_cpus=1)(_run_chunk)
+        futures = [remote.remote(self.ref, c, objective, 1) for c in chunks]
+        return [row for part in self._ray.get(futures) for row in part]
+
+    def close(self) -> None:
+        if self._ray is not None and self.address is None:
+            self._ray.shutdown()
+
+
+# -- tuning -------------------------------------------------------------------------------
+
+TUNABLE = ("K1", "K2", "kp", "ki")
+BOUNDS = {"K1": (1e-3, 20.0), "K2": (1e-2, 100.0), "kp": (1e-4, 1.0), "ki": (1e-3, 10.0)}
+
+
+def _summary(row: dict, names: Sequence[str]) -> dict[str, Any]:
+    m = row["metrics"]
+    return {
+        "params": {k: row["params"][k] for k in names},
+        "objective": row["objective"],
+        "converged_at_s": m["converged_at_s"],
+        "lateral_error_final_m": m["lateral_error_final_m"],
+        "lateral_error_mean_last_20s_m": m["lateral_error_mean_last_20s_m"],
+        "path_error_mean_last_20s_m": m["path_error_mean_last_20s_m"],
+        "x2_integral_m_s": row["x2_integral_m_s"],
+        "saturated_fraction": m["saturated_fraction"],
+        "max_wheel_speed_rad_s": m["max_wheel_speed_rad_s"],
+    }
+
+
+def tune(runner: Runner, *, names: Sequence[str] = ("K1", "K2"), budget: int = 48, objective: str = "iae_x2",
+         seed: int = 1, popsize: int | None = None, progress=None) -> dict[str, Any]:
+    """CMA-ES over log(gains), a generation per batch; the scenario's gains are the start
+    and the baseline. Returns {"baseline", "best", "evaluations", "generations"}."""
+    import cma
+
+    if objective not in OBJECTIVES:
+        raise ScenarioError(f"unknown objective '{objective}'; known: {', '.join(OBJECTIVES)}")
+    for name in names:
+        if name not in TUNABLE:
+            raise ScenarioError(f"--params: '{name}' cannot be tuned; tunable: {', '.join(TUNABLE)}")
+    if budget < 2:
+        raise ScenarioError(f"--budget must be >= 2 evaluations, got {budget}")
+    sc = runner.scenario
+    from .firmware import FirmwareConfig
+
+    start = {"K1": sc.K1, "K2": sc.K2, "kp": sc.kp if sc.kp is not None else FirmwareConfig.kp,
+             "ki": sc.ki if sc.ki is not None else FirmwareConfig.ki}
+    x0 = [math.log(start[k]) for k in names]
+    lo = [math.log(BOUNDS[k][0]) for k in names]
+    hi = [math.log(BOUNDS[k][1]) for k in names]
+    opts = {"seed": seed, "bounds": [lo, hi], "verbose": -9}
+    if popsize:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(x0, 0.5, opts)
+    used = 0
+    baseline = None
+    best = None
+    generation = 0
+    while used < budget and not es.stop():
+        xs = es.ask()
+        xs = xs[: max(1, budget - used)] if len(xs) > budget - used else xs
+        params = {k: np.exp([x[j] for x in xs]) for j, k in enumerate(names)}
+        if baseline is None:  # the paper's (the scenario's) gains ride along in the first batch
+            for k in names:
+                params[k] = np.append(params[k], start[k])
+        rows = runner.run(params, objective)
+        if baseline is None:
+            baseline = rows.pop()
+        used += len(xs)
+        values = [r["objective"] for r in rows]
+        if len(xs) == es.popsize:
+            es.tell(xs, values)
+        for r in rows:
+            if best is None or r["objective"] < best["objective"]:
+                best = r
+        generation += 1
+        if progress is not None:
+            progress(generation, used, best["objective"])
+        if len(xs) < es.popsize:
+            break
+    return {"baseline": _summary(baseline, names), "best": _summary(best, names),
+            "evaluations": used + 1, "generations": generation, "objective": objective}
+
+
+def tuned_toml(result: dict[str, Any], *, include: str, command: str) -> str:
+    """A scenario file with the best gains: run it, or include it from another."""
+    b, base = result["best"], result["baseline"]
+    lines = [
+        f"# {command}",
+        f"# objective {result['objective']}: {b['objective']:.6g} (the starting gains: {base['objective']:.6g}), "
+        f"{result['evaluations']} evaluations",
+        f'include = "{include}"',
+        "",
+    ]
+    ctl = {k: v for k, v in b["params"].items() if k in ("K1", "K2")}
+    fw = {k: v for k, v in b["params"].items() if k in ("kp", "ki")}
+    if ctl:
+        lines += ["[controller]"] + [f"{k} = {v!r}" for k, v in ctl.items()] + [""]
+    if fw:
+        lines += ["[firmware]"] + [f"{k} = {v!r}" for k, v in fw.items()] + [""]
+    return "\n".join(lines)
+
+
+# -- sweeps -------------------------------------------------------------------------------
+
+SWEEP_METRICS = ("lateral_error_final_m", "lateral_error_mean_last_20s_m", "path_error_mean_last_20s_m",
+                 "converged_at_s.0.05", "max_wheel_speed_rad_s", "saturated_fraction", "x2_integral_m_s")
+
+
+def parse_vary(items: Sequence[str]) -> dict[str, tuple[float, float]]:
+    out = {}
+    for item in items:
+        name, sep, rng = item.partition("=")
+        lo_s, sep2, hi_s = rng.partition(":")
+        if not sep or not sep2:
+            raise ScenarioError(f"--vary needs name=low:high, got '{item}'")
+        if name not in PARAMS:
+            import difflib
+
+            close = difflib.get_close_matches(name, PARAMS, n=1)
+            raise ScenarioError(f"--vary: unknown parameter '{name}'" + (f" (did you mean '{close[0]}'?)" if close
+                                                                          else "") + f"; known: {', '.join(PARAMS)}")
+        try:
+            lo, hi = float(lo_s), float(hi_s)
+        except ValueError:
+            raise ScenarioError(f"--vary {name}: low and high must be numbers, got '{rng}'") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ScenarioError(f"--vary {name}: need low <= high, got {lo:g}:{hi:g}")
+        out[name] = (lo, hi)
+    if not out:
+        raise ScenarioError("sweep needs at least one --vary name=low:high")
+    return out
+
+
+def _metric(row: dict, name: str) -> float:
+    if name == "x2_integral_m_s":
+        return row["x2_integral_m_s"]
+    if name.startswith("converged_at_s."):
+        v = row["metrics"]["converged_at_s"][name.split(".", 1)[1]]
+    else:
+        v = row["metrics"][name]
+    return math.nan if v is None else float(v)
+
+
+def sweep(runner: Runner, vary: dict[str, tuple[float, float]], *, samples: int, seed: int) -> dict[str, Any]:
+    """Uniform samples of the varied parameters (seeded); the distribution of each metric."""
+    if samples < 1:
+        raise ScenarioError(f"--samples must be >= 1, got {samples}")
+    rng = np.random.default_rng(seed)
+    params = {k: rng.uniform(lo, hi, samples) for k, (lo, hi) in vary.items()}
+    rows = runner.run(params)
+    table = {name: np.array([_metric(r, name) for r in rows]) for name in SWEEP_METRICS}
+    conv = table["converged_at_s.0.05"]
+    summary = {}
+    for name, v in table.items():
+        ok = v[np.isfinite(v)]
+        summary[name] = ({"median": float(np.median(ok)), "p05": float(np.percentile(ok, 5)),
+                          "p95": float(np.percentile(ok, 95))} if len(ok) else
+                         {"median": None, "p05": None, "p95": None})
+    return {"samples": samples, "seed": seed, "vary": {k: list(v) for k, v in vary.items()},
+            "converged_fraction": float(np.mean(np.isfinite(conv))), "metrics": summary,
+            "rows": [{"params": r["params"], **{n: _metric(r, n) for n in SWEEP_METRICS}} for r in rows]}
