@@ -22,30 +22,27 @@ from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scena
 from twin.errors import ScenarioError, TwinError
 
 
-def _fraction(name: str):
+def _number(name: str, ok, rule: str):
+    """An argparse type: a float that passes ok(v), else one line naming the rule."""
+
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got '{text}'") from None
-        if not 0.0 <= v <= 1.0:
-            raise argparse.ArgumentTypeError(f"{name} must be a fraction in [0, 1], got {v:g}")
+        if not (math.isfinite(v) and ok(v)):
+            raise argparse.ArgumentTypeError(f"{name} must be {rule}, got {text}")
         return v
 
     return parse
+
+
+def _fraction(name: str):
+    return _number(name, lambda v: 0.0 <= v <= 1.0, "a fraction in [0, 1]")
 
 
 def _positive(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got '{text}'") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
-        return v
-
-    return parse
+    return _number(name, lambda v: v > 0, "> 0")
 
 
 def _gains(text: str) -> tuple[float, float, float]:
