@@ -49,7 +49,7 @@ _SCALAR_TYPES = (float, int, np.floating, np.integer)
 
 def is_scalar(*xs: object) -> bool:
     """True when every argument is a plain number (not an array)."""
-    for x in xs:
+    for x in xs:  # noqa: SIM110 - a loop: all() over a generator costs twice as much a call
         if type(x) is not float and not isinstance(x, _SCALAR_TYPES):
             return False
     return True

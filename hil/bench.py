@@ -232,8 +232,8 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     }
 
 
-TARGETS = {"batch_over_raw": 0.8, "sim_over_raw": 1.3, "rrd_overhead": 0.20, "hil_latency_p99_ms": 1.0, "hil_frames_lost": 0,
-           "peak_rss_mb": 150.0, "peak_rss_rrd_mb": 300.0}
+TARGETS = {"batch_over_raw": 0.8, "sim_over_raw": 1.3, "rrd_overhead": 0.20, "hil_latency_p99_ms": 1.0,
+           "hil_frames_lost": 0, "peak_rss_mb": 150.0, "peak_rss_rrd_mb": 300.0}
 
 
 def format_table(f: dict[str, Any]) -> str:

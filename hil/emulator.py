@@ -76,10 +76,8 @@ class RawPort:
     @staticmethod
     def _open(path: str) -> int:
         fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        try:
+        with contextlib.suppress(OSError):  # not a terminal (a FIFO, a socket): raw already
             tty.setraw(fd)
-        except OSError:
-            pass  # not a terminal (a FIFO, a socket): raw already
         return fd
 
     def read(self) -> bytes:

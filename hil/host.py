@@ -462,10 +462,8 @@ class Host:
         link = self.link
         if link is not None:
             if link.alive and not self.opt.passive:
-                try:
+                with contextlib.suppress(LinkError):
                     link.send(P.Command(0.0, 0.0, 0))  # stop and disarm before letting go
-                except LinkError:
-                    pass
             link.close()
         if self.session is not None:
             self.session.close()

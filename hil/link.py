@@ -97,10 +97,9 @@ class Link:
         except (serial.SerialException, OSError, ValueError) as e:
             raise LinkError(f"cannot open serial port {url}: {_reason(e)}") from None
         if _is_device(url) and hasattr(port, "set_low_latency_mode"):
-            try:
+            # not a USB-serial driver (a pty, a UART): nothing to lower
+            with contextlib.suppress(OSError, ValueError, AttributeError):
                 port.set_low_latency_mode(True)
-            except (OSError, ValueError, AttributeError):
-                pass  # not a USB-serial driver (a pty, a UART): nothing to lower
         with contextlib.suppress(serial.SerialException, OSError):
             port.reset_input_buffer()
         return cls(port, url, **kwargs)

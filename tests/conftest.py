@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import pytest
 
+from twin.scenario import load_scenario
+from twin.sim import Simulation
+
 
 def pytest_addoption(parser):
     parser.addoption("--slow", action="store_true", default=False,
                      help="nightly-style volumes: 50 MB through the protocol fuzzer instead of 1.2 MB")
-
-from twin.scenario import load_scenario
-from twin.sim import Simulation
 
 
 @pytest.fixture(scope="session")

@@ -9,6 +9,8 @@ import pytest
 
 from controllers import kinematics as kin
 from controllers.lyapunov import (
+    LawState,
+    LyapunovParams,
     error_dynamics,
     law,
     lyapunov_control,
@@ -16,8 +18,6 @@ from controllers.lyapunov import (
     lyapunov_Vdot,
     lyapunov_Vdot_ideal,
     tracking_error,
-    LawState,
-    LyapunovParams,
 )
 from controllers.pid import PIDParams, PIDState, pid_step
 from controllers.trajectories import (
@@ -48,7 +48,7 @@ def _ids(t):
 def test_trajectory_derivatives_match_finite_differences(traj):
     t = np.linspace(0.5, 29.5, 400)
     h = 1e-5
-    x, y, dx, dy, ddx, ddy = traj.derivatives(t)
+    _x, _y, dx, dy, ddx, ddy = traj.derivatives(t)
     xp, yp, dxp, dyp, _, _ = traj.derivatives(t + h)
     xm, ym, dxm, dym, _, _ = traj.derivatives(t - h)
     np.testing.assert_allclose(dx, (xp - xm) / (2 * h), atol=1e-7)
@@ -99,10 +99,10 @@ def test_vdot_matches_eq14_and_a_finite_difference_along_eq10():
 def test_error_is_robot_b_in_robot_a_frame():
     # B one metre ahead along A's heading of 90 degrees: X1 = 1, X2 = 0
     X1, X2, X3 = tracking_error(1.0, 2.0, math.pi / 2, 1.0, 3.0, math.pi / 2)
-    assert (X1, X2, X3) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)
+    assert pytest.approx((1.0, 0.0, 0.0), abs=1e-12) == (X1, X2, X3)
     # B to A's left: X2 > 0; X3 wraps into [-pi, pi)
     X1, X2, X3 = tracking_error(0.0, 0.0, 0.0, 0.0, 0.5, 3 * math.pi)
-    assert X2 == pytest.approx(0.5) and X3 == pytest.approx(-math.pi)
+    assert pytest.approx(0.5) == X2 and pytest.approx(-math.pi) == X3
 
 
 def test_law_saturates_and_hold_keeps_omega_near_the_seam():
@@ -181,7 +181,7 @@ def test_pid_clamps_its_integrator_while_saturated():
 
 def test_pid_derivative_is_filtered_when_kd_positive():
     p = PIDParams(kp=0.01, ki=0.0, kd=0.001)
-    u, st = pid_step(1.0, PIDState(), p)  # a step: the filter spreads the kick
+    _u, st = pid_step(1.0, PIDState(), p)  # a step: the filter spreads the kick
     tf = p.kd / (p.kp * p.derivative_filter_n)
     assert st.derivative == pytest.approx(p.kd / (tf + p.dt_s))
     assert pid_step(1.0, PIDState(), PIDParams(kd=0.0))[1].derivative == 0.0

@@ -154,10 +154,7 @@ def _build_trajectory(spec: Any) -> tuple[str, Trajectory]:
     if kind not in TRAJECTORIES:
         raise ScenarioError(f"unknown trajectory kind '{kind}'{_hint(str(kind), TRAJECTORIES)}")
     cls = TRAJECTORIES[kind]
-    if kind == "spline":
-        known = {"times_s", "xs_m", "ys_m"}
-    else:
-        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    known = {"times_s", "xs_m", "ys_m"} if kind == "spline" else {f.name for f in fields(cls)}  # type: ignore[arg-type]
     for k, v in spec.items():
         if k not in known:
             raise _unknown("trajectory.", k, known)
