@@ -75,9 +75,10 @@ def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
     g.add_argument("--jitter-ms", type=float, default=0.0, metavar="MS",
                    help="delay every frame out by a further 0..MS, in order")
     g.add_argument("--garbage-at", type=float, metavar="S",
-                   help="send random bytes instead of frames from robot time S")
-    g.add_argument("--silent-at", type=float, metavar="S", help="stop all output at robot time S")
-    g.add_argument("--close-at", type=float, metavar="S", help="close the port and exit at robot time S")
+                   help="send random bytes instead of frames, S seconds (robot time) after the first arming")
+    g.add_argument("--silent-at", type=float, metavar="S", help="stop all output S seconds after the first arming")
+    g.add_argument("--close-at", type=float, metavar="S",
+                   help="close the port and exit S seconds after the first arming")
     g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
 
 

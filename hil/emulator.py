@@ -23,7 +23,8 @@ device is opened raw; if it goes away the emulator keeps its physical state (the
 watchdog brakes the wheels), and reopens the same path when it comes back.
 
 Faults for testing, applied to outgoing TELEMETRY: `drop` and `corrupt` (fractions,
-seeded), `latency_ms`; `silent_at_s` stops all output from that robot time; `close_at_s`
+seeded), `latency_ms`; `silent_at_s` stops all output that long after the robot was first
+armed (the run's own clock, like the scenario's disturbances); `close_at_s`
 closes the port and ends the run. What was injected is counted in `injected`.
 """
 
@@ -229,7 +230,7 @@ class Emulator:
             t = self.t = k * dt
             if opt.duration_s is not None and t >= opt.duration_s:
                 break
-            if opt.close_at_s is not None and t >= opt.close_at_s:
+            if self._past(opt.close_at_s, t):
                 break
             self._service_port(t)
             self.plant.tick(t)
@@ -360,12 +361,15 @@ class Emulator:
     # output --------------------------------------------------------------------------
 
     def _silent(self) -> bool:
-        s = self.options.silent_at_s
-        return s is not None and self.t >= s
+        return self._past(self.options.silent_at_s, self.t)
+
+    def _past(self, after_arm_s: float | None, t: float) -> bool:
+        """Is t past a fault time given in seconds after the first arming? Faults are
+        for runs: a robot nobody has armed yet has none, however slowly the host starts."""
+        return after_arm_s is not None and self.armed_at_s is not None and t >= self.armed_at_s + after_arm_s
 
     def _garbage(self) -> bool:
-        g = self.options.garbage_at_s
-        return g is not None and self.t >= g
+        return self._past(self.options.garbage_at_s, self.t)
 
     def _send(self, message: P.Message) -> None:
         if self._silent() or self.port_gone_at is not None:

@@ -267,7 +267,9 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
                "--reconnect", "10", "--record", str(session), "--json"]
         hostp = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            time.sleep(2.5)  # about 5 s of robot time
+            from test_reliability import _wait_for_control
+
+            _wait_for_control(session, seconds_of_control=2.0)
             socat.terminate()
             socat.wait(timeout=5)
             time.sleep(0.6)  # the cable is out

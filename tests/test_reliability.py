@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from hil import protocol as P
-from hil.session import EVENT, RX, read_session
+from hil.session import EVENT, RX, SessionError, read_session
 from twin.cli import main
 
 TWIN = [sys.executable, "-m", "twin.cli"]
@@ -69,6 +69,22 @@ def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
           f"(clean {clean['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm)")
 
 
+def _wait_for_control(session: Path, *, seconds_of_control: float = 1.0, timeout_s: float = 60.0) -> None:
+    """Until the host's session file shows it in control for a while: a loaded machine
+    may take seconds to start a process, and a fault before control is another test."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            _, records, _ = read_session(session)
+        except SessionError:  # not written yet
+            records = []
+        start = next((t for k, t, d in records if k == EVENT and d["kind"] == "control_start"), None)
+        if start is not None and any(k == RX and t > start + seconds_of_control for k, t, _ in records):
+            return
+        time.sleep(0.05)
+    raise AssertionError("the host never took control")
+
+
 def _detection_s(session: Path) -> tuple[float, str]:
     _, records, _ = read_session(session)
     last_rx = max(t for k, t, _ in records if k == RX)
@@ -93,7 +109,7 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         if name == "killed":
-            time.sleep(2.0)
+            _wait_for_control(session)
             emu.kill()
         _, err = host.communicate(timeout=30)
     finally:
@@ -116,12 +132,13 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
     assert any(f is not None and isinstance(f.message, P.Telemetry) for f in tel)
 
 
-def test_a_silent_host_trips_the_robots_watchdog_within_its_period():
+def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path):
+    session = tmp_path / "s.twinsession"
     emu, port = _start_emulator("circle", "--speed", "1")
-    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port],
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        time.sleep(2.0)
+        _wait_for_control(session)
         host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
         time.sleep(0.6)
         host.kill()
@@ -145,7 +162,7 @@ def test_interrupting_a_hil_run_commands_the_robot_to_zero_first(tmp_path, sig, 
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session),
                              "--out", str(tmp_path / "o")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(2.5)
+        _wait_for_control(session)
         host.send_signal(sig)
         _, err = host.communicate(timeout=15)
         time.sleep(0.5)  # longer than the watchdog: had the host not stopped it, it would trip
