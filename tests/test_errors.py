@@ -3,6 +3,7 @@ traceback, the documented words, and no output left behind."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shlex
 import subprocess
@@ -111,23 +112,16 @@ INFO = P.Info(layout_hash=P.LAYOUT_HASH, fw_major=9, fw_minor=0, fw_patch=0, enc
               firmware_rate_hz=200, telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0)
 
 
-def test_a_robot_of_another_protocol_version_is_named(capsys):
-    path, close = _fake_robot(INFO, version=2)
+@pytest.mark.parametrize("info, version, words", [
+    (INFO, 2, "the robot speaks protocol version 2; this host speaks version 1"),
+    (dataclasses.replace(INFO, layout_hash=0x12345678), P.PROTOCOL_VERSION,
+     "another protocol layout (hash 0x12345678, firmware 9.0.0)"),
+], ids=["version", "layout"])
+def test_a_robot_built_from_another_protocol_is_named(capsys, info, version, words):
+    path, close = _fake_robot(info, version=version)
     try:
         assert main(["hil", "circle", "--port", path, "--duration", "1"]) == 2
     finally:
         close()
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "the robot speaks protocol version 2; this host speaks version 1" in err[0], err
-
-
-def test_a_robot_of_another_layout_is_named(capsys):
-    import dataclasses
-
-    path, close = _fake_robot(dataclasses.replace(INFO, layout_hash=0x12345678))
-    try:
-        assert main(["hil", "circle", "--port", path, "--duration", "1"]) == 2
-    finally:
-        close()
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "another protocol layout (hash 0x12345678, firmware 9.0.0)" in err[0], err
+    assert len(err) == 1 and words in err[0], err
