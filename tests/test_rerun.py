@@ -348,3 +348,17 @@ def test_a_failed_run_leaves_a_partial_recording_not_a_complete_one(tmp_path, ca
     ents = read_rrd(partial)  # readable, and holds the run up to the fault
     t = ents["/plots/states/X2"]["t"]
     assert 2.5 < t[-1] <= 3.01
+
+
+def test_paper_writes_a_recording_and_a_figure_of_each_experiment(tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    assert main(["paper", "--out", str(tmp_path), "--rrd", "--plot"]) == 0
+    assert "pass" in capsys.readouterr().out
+    for name, rows in (("hypotrochoid", 15001), ("lissajous", 10001)):
+        rrd = tmp_path / name / f"{name}.rrd"
+        assert RrdReader(rrd).blueprints(), name
+        assert len(read_rrd(rrd)["/plots/states/X2"]["t"]) == rows
+        assert (tmp_path / name / f"{name}.png").stat().st_size > 10_000
+    assert main(["paper", "--rrd"]) == 2
+    assert "give --out" in capsys.readouterr().err

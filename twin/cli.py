@@ -360,15 +360,35 @@ def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list
 def cmd_paper(args: argparse.Namespace) -> int:
     from .outputs import prepare_out_dir, write_outputs
 
+    if (args.rrd or args.plot) and not args.out:
+        raise ScenarioError("--rrd and --plot of twin paper write under --out DIR; give --out")
     out = prepare_out_dir(args.out) if args.out else None
     results = {}
     for name in ("hypotrochoid", "lissajous"):
         print(f"running {name} ...", file=sys.stderr)
-        sim, res = _run(run_scenario(name, [], duration=None), progress=sys.stderr.isatty())
+        scenario = run_scenario(name, [], duration=None)
+        sink = None
+        if args.rrd and out is not None:
+            from pathlib import Path
+
+            from .rerun_log import RerunSink, RerunTargets
+
+            (out / name).mkdir(exist_ok=True)
+            sink = RerunSink(RerunTargets(rrd=Path(out / name / f"{name}.rrd")), recording_name=name)
+        try:
+            sim, res = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
+        except BaseException:
+            if sink is not None:
+                sink.close(complete=False)
+            raise
         results[name] = (sim, res)
         if out is not None:
             (out / name).mkdir(exist_ok=True)
             write_outputs(out / name, res.metrics, res.log, sim.rows)
+            if args.plot:
+                from .plot import save_summary_png
+
+                save_summary_png(res.log, sim.rows, res.metrics, scenario, out / name / f"{name}.png")
     hyp, lis = results["hypotrochoid"][1], results["lissajous"][1]
     rows = paper_claims(hyp.metrics, lis.metrics, hyp.log)
     header = ("claim", "paper", "twin", "")
@@ -415,6 +435,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
     pp = sub.add_parser("paper", help="run the paper's two experiments and print paper versus twin")
     pp.add_argument("--out", metavar="DIR", help="write each run's files under DIR/<experiment>/")
+    pp.add_argument("--rrd", action="store_true",
+                    help="with --out: a Rerun recording of each, DIR/<experiment>/<experiment>.rrd")
+    pp.add_argument("--plot", action="store_true",
+                    help="with --out: a summary figure of each, DIR/<experiment>/<experiment>.png")
     pp.set_defaults(func=cmd_paper)
 
     def many_args(q: argparse.ArgumentParser) -> None:
