@@ -124,7 +124,7 @@ def time_batch(n: int, duration_s: float, reps: int) -> tuple[list[float], list[
 def time_hil(robot_s: float) -> dict[str, Any]:
     from hil.host import Host, HostOptions
 
-    cmd = [sys.executable, "-m", "twin.cli", "emulate", "line", "--telemetry-rate", "1000",
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", SCENARIO, "--telemetry-rate", "1000",
            "--firmware-rate", "1000", "--speed", "1"]
     emu = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
