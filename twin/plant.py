@@ -98,57 +98,39 @@ class Plant:
 
     def tick(self, tt: float) -> None:
         """One firmware period starting at time tt (s). Raises SimulationDiverged."""
-        # the hot path (30 000 calls a 150 s run): attributes bound once in _bind()
-        if self.active or tt + 1e-9 >= self._next_start_s:
-            self._disturb(tt)
-        d = self.data
-        if self._noisy:
-            cl, cr = self.read_counts(0), self.read_counts(1)
-        else:
-            qp, cpr = d.qpos, self.counts_per_rad
-            cl, cr = math.floor(qp[self._ql] * cpr), math.floor(qp[self._qr] * cpr)
-        duty_l, duty_r = self._fw_tick(cl, cr, now_s=tt)
-        ctrl, qvel, al, ar = d.ctrl, d.qvel, self._al, self._ar
-        oc, vf, supply = self.open_circuit, self.voltage_factor, self.supply_v
-        # an open circuit: the back-EMF voltage, so the winding carries no current
-        ctrl[al] = self._gear_k[0] * qvel[self._dl] if oc[0] else duty_l * supply * vf[0]
-        ctrl[ar] = self._gear_k[1] * qvel[self._dr] if oc[1] else duty_r * supply * vf[1]
-        self._step(self.model, d, nstep=self.n_phys_per_tick)
-        if self._warn_bad.number > 0:
-            # MuJoCo has already reset the state; the tick's time is the news
-            text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
-            raise SimulationDiverged(tt + 1.0 / self.firmware_rate_hz,
-                                     f"MuJoCo: {text}; check the timestep, gains and forces")
+        self.advance(tt, 1)
 
     def advance(self, t: float, n: int) -> None:
-        """n firmware periods from time t: `tick` n times, with what it reads bound once.
+        """n firmware periods from time t: disturbances, encoder sample, PIDs, physics.
 
-        The same steps as `tick` (which stays the one-period reference); this is the
-        loop `twin sim` runs between control instants, 30 000 periods a 150 s run, where
-        attribute lookups and a call per period are a tenth of the Python time."""
-        if n <= 0:
-            return
-        if self.active or self._noisy or t + (n - 1) / self.firmware_rate_hz + 1e-9 >= self._next_start_s:
-            dt = 1.0 / self.firmware_rate_hz
-            for j in range(n):
-                self.tick(t + j * dt)
-            return
+        The loop `twin sim` runs between control instants, 30 000 periods a 150 s run:
+        what it reads is bound once per call, since attribute lookups and a call per
+        period would be a tenth of the Python time."""
         d, m = self.data, self.model
         qp, qvel, ctrl = d.qpos, d.qvel, d.ctrl
         ql, qr, dl, dr, al, ar = self._ql, self._qr, self._dl, self._dr, self._al, self._ar
         cpr, fw_tick, step, nstep = self.counts_per_rad, self._fw_tick, self._step, self.n_phys_per_tick
         gl, gr = self._gear_k
-        oc, vf, supply = self.open_circuit, self.voltage_factor, self.supply_v
+        # disturbances change these lists in place, so the bound names stay current
+        active, oc, vf, supply = self.active, self.open_circuit, self.voltage_factor, self.supply_v
         warn, floor = self._warn_bad, math.floor
         dt = 1.0 / self.firmware_rate_hz
         for j in range(n):
             tt = t + j * dt
-            # .item(): a Python float straight away, half the cost of indexing then converting
-            duty_l, duty_r = fw_tick(floor(qp.item(ql) * cpr), floor(qp.item(qr) * cpr), now_s=tt)
+            if active or tt + 1e-9 >= self._next_start_s:
+                self._disturb(tt)
+            if self._noisy:
+                cl, cr = self.read_counts(0), self.read_counts(1)
+            else:
+                # .item(): a Python float straight away, half the cost of indexing then converting
+                cl, cr = floor(qp.item(ql) * cpr), floor(qp.item(qr) * cpr)
+            duty_l, duty_r = fw_tick(cl, cr, now_s=tt)
+            # an open circuit: the back-EMF voltage, so the winding carries no current
             ctrl[al] = gl * qvel.item(dl) if oc[0] else duty_l * supply * vf[0]
             ctrl[ar] = gr * qvel.item(dr) if oc[1] else duty_r * supply * vf[1]
             step(m, d, nstep=nstep)
             if warn.number > 0:
+                # MuJoCo has already reset the state; the tick's time is the news
                 text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
                 raise SimulationDiverged(tt + dt, f"MuJoCo: {text}; check the timestep, gains and forces")
 
