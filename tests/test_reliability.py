@@ -152,7 +152,9 @@ def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path):
     # "emulator: t=3.215 s watchdog: motors stopped, last valid command at 3.010 s"
     t_stop = float(lines[0].split("t=")[1].split()[0])
     t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
-    assert 0.2 <= t_stop - t_last <= 0.2 + 0.005 + 1e-6, lines[0]
+    # the line prints whole milliseconds; subtracting the parsed decimals leaves float
+    # noise (1.66 - 1.46 = 0.19999999999999996), so compare in those milliseconds
+    assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
