@@ -9,17 +9,18 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario
+from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario, scenario_raw
 from twin.errors import ScenarioError, TwinError
+from twin.scenario import from_dict
 
 
 def _number(name: str, ok, rule: str):
@@ -211,19 +212,11 @@ def _stop_emulator(proc: subprocess.Popen | None) -> dict | None:
 # -- hil ----------------------------------------------------------------------------------
 
 
-def _scenario_meta(args: argparse.Namespace) -> dict:
-    src = {"source": args.scenario, "overrides": list(args.set)}
-    if args.duration is not None:
-        src["overrides"].append(f"duration_s={args.duration!r}")
-    if args.scenario.endswith(".toml") and os.path.isfile(args.scenario):
-        src["toml"] = Path(args.scenario).read_text()
-    return {"scenario": src}
-
-
 def cmd_hil(args: argparse.Namespace) -> int:
     from .host import Host, HostOptions
 
-    scenario = run_scenario(args.scenario, args.set, duration=args.duration)
+    raw = scenario_raw(args.scenario, args.set, duration=args.duration)
+    scenario = from_dict(copy.deepcopy(raw))
     if args.record is not None:
         rec = Path(args.record)
         if rec.is_dir():
@@ -237,7 +230,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         opts = HostOptions(port=port, duration_s=scenario.duration_s, baudrate=args.baud, gains=args.gains,
                            passive=args.passive, record=Path(args.record) if args.record else None,
                            reconnect_s=args.reconnect, telemetry_timeout_s=args.telemetry_timeout_ms / 1e3,
-                           shadow=not args.no_shadow, meta=_scenario_meta(args))
+                           shadow=not args.no_shadow, meta={"scenario": raw})
         host = Host(scenario, opts, sinks=[o.sink] if o.sink else [])
         t0 = time.perf_counter()
         result = host.run()

@@ -3,7 +3,7 @@
     core, result = replay(Path("runs/s.twinsession"), sinks=[...])
 
 The session file (`hil.session`) holds every frame the host sent and received. Replay
-rebuilds the scenario from the session's header, takes the robot's INFO from the first
+takes the scenario from the session's header (recorded as data), takes the robot's INFO from the first
 one received, and feeds `hil.host.HostCore` the received frames the live host acted on:
 those after the `control_start` event and outside each `gap_start` .. `gap_end` window,
 which the host writes atomically with emptying its queue (`Link.mark`). GAINS_ACK frames
@@ -16,7 +16,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from twin.scenario import Scenario, load_scenario
+from twin.errors import ScenarioError
+from twin.scenario import Scenario, from_dict
 
 from . import protocol as P
 from .host import HostCore
@@ -24,19 +25,15 @@ from .session import EVENT, RX, SessionError, read_session
 
 
 def scenario_from_meta(meta: dict) -> Scenario:
-    src = meta.get("scenario")
-    if not isinstance(src, dict) or "source" not in src:
+    """The scenario the session ran: its header holds it as plain data, includes and
+    overrides already applied, so the files it came from are not needed."""
+    raw = meta.get("scenario")
+    if not isinstance(raw, dict):
         raise SessionError("the session header does not say which scenario ran")
-    overrides = list(src.get("overrides", []))
-    text = src.get("toml")
-    if text is not None:
-        import tempfile
-
-        with tempfile.TemporaryDirectory() as d:
-            f = Path(d) / Path(src["source"]).name
-            f.write_text(text)
-            return load_scenario(str(f), overrides)
-    return load_scenario(src["source"], overrides)
+    try:
+        return from_dict(raw)
+    except ScenarioError as e:
+        raise SessionError(f"the session's scenario is not valid here: {e}") from None
 
 
 def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:

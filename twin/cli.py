@@ -48,15 +48,22 @@ def _progress(enabled: bool) -> Callable[[float], None] | None:
     return report
 
 
-def run_scenario(source: str, overrides: Sequence[str], *, duration: float | None):
-    from .scenario import load_scenario
+def scenario_raw(source: str, overrides: Sequence[str], *, duration: float | None) -> dict[str, Any]:
+    """The scenario a command names, as plain data (includes, --set and --duration applied)."""
+    from .scenario import resolve_raw
 
     items = list(overrides)
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):
             raise ScenarioError(f"--duration must be > 0 s, got {duration:g}")
         items.append(f"duration_s={duration!r}")
-    return load_scenario(source, items)
+    return resolve_raw(source, items)
+
+
+def run_scenario(source: str, overrides: Sequence[str], *, duration: float | None):
+    from .scenario import from_dict
+
+    return from_dict(scenario_raw(source, overrides, duration=duration))
 
 
 def _run(scenario, *, progress: bool, sinks=()):
@@ -204,20 +211,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _runner(args: argparse.Namespace):
-    import os
+    from .many import Runner
 
-    from .many import Runner, ScenarioRef
-
-    overrides = list(args.set)
-    if args.duration is not None:
-        if not (math.isfinite(args.duration) and args.duration > 0):
-            raise ScenarioError(f"--duration must be > 0 s, got {args.duration:g}")
-        overrides.append(f"duration_s={args.duration!r}")
-    toml = None
-    if args.scenario.endswith(".toml") and os.path.isfile(args.scenario):
-        run_scenario(args.scenario, overrides, duration=None)  # includes resolve from the file's own folder
-    ref = ScenarioRef(args.scenario, tuple(overrides), toml)
-    return Runner(ref, backend=args.backend, address=args.address, chunk=args.chunk)
+    return Runner(scenario_raw(args.scenario, args.set, duration=args.duration), backend=args.backend,
+                  address=args.address, chunk=args.chunk)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:

@@ -1,6 +1,6 @@
 """Many twins at once: gain tuning (CMA-ES) and Monte Carlo sweeps, on batches, local or on Ray.
 
-    runner = Runner(ScenarioRef("hypotrochoid", ["duration_s=60.0"]), backend="local")
+    runner = Runner(resolve_raw("hypotrochoid", ["duration_s=60.0"]), backend="local")
     best = tune(runner, names=("K1", "K2"), budget=48)
     table = sweep(runner, {"chassis_mass_kg": (0.9, 1.5)}, samples=200, seed=1)
 
@@ -24,6 +24,7 @@ which is one batch. Objectives (`OBJECTIVES`):
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -33,29 +34,9 @@ import numpy as np
 
 from .batch import PARAMS, BatchRun
 from .errors import ScenarioError
-from .scenario import Scenario, load_scenario
+from .scenario import from_dict
 
 SATURATION_WEIGHT_M_S = 0.5
-
-
-@dataclass(frozen=True)
-class ScenarioRef:
-    """A scenario as a source and overrides, rebuilt where it runs (a Ray worker too)."""
-
-    source: str
-    overrides: tuple[str, ...] = ()
-    toml: str | None = None  # the file's text, for workers that do not share its folder
-
-    def load(self) -> Scenario:
-        if self.toml is None:
-            return load_scenario(self.source, list(self.overrides))
-        import tempfile
-        from pathlib import Path
-
-        with tempfile.TemporaryDirectory() as d:
-            f = Path(d) / Path(self.source).name
-            f.write_text(self.toml)
-            return load_scenario(str(f), list(self.overrides))
 
 
 def _x2_integral(log: dict[str, np.ndarray], i: int, dt: float) -> float:
@@ -74,9 +55,10 @@ def objective_converged_at(metrics: dict[str, Any], log, i: int, dt: float) -> f
 OBJECTIVES: dict[str, Callable] = {"iae_x2": objective_iae_x2, "converged_at": objective_converged_at}
 
 
-def _run_chunk(ref: ScenarioRef, params: dict[str, list[float]], objective: str | None, nthread: int) -> list[dict]:
+def _run_chunk(raw: dict[str, Any], params: dict[str, list[float]], objective: str | None,
+               nthread: int) -> list[dict]:
     """One batch: per robot, its metrics (and its objective when asked). Runs anywhere."""
-    sc = ref.load()
+    sc = from_dict(copy.deepcopy(raw))
     res = BatchRun(sc, {k: np.asarray(v) for k, v in params.items()}, nthread=nthread).run()
     for m in res.metrics:
         m.pop("wall_time_s", None)
@@ -94,9 +76,10 @@ def _run_chunk(ref: ScenarioRef, params: dict[str, list[float]], objective: str 
 
 @dataclass
 class Runner:
-    """Where chunks run. `backend`: "local" (this process) or "ray"."""
+    """Where chunks run. `backend`: "local" (this process) or "ray". `raw` is the
+    scenario as `twin.scenario.resolve_raw` gives it, so a worker needs no files."""
 
-    ref: ScenarioRef
+    raw: dict[str, Any]
     backend: str = "local"
     address: str | None = None
     chunk: int = 64
@@ -122,7 +105,7 @@ class Runner:
                     raise ScenarioError(f"cannot reach the Ray cluster at {self.address or 'a new local one'}: "
                                         f"{str(e).splitlines()[0]}") from None
             self._ray = ray
-        self.scenario = self.ref.load()  # checks it here, before any work is sent
+        self.scenario = from_dict(copy.deepcopy(self.raw))  # checks it here, before any work is sent
 
     def run(self, params: dict[str, np.ndarray], objective: str | None = None) -> list[dict]:
         n = len(next(iter(params.values()))) if params else 1
@@ -130,9 +113,9 @@ class Runner:
         chunks = [{k: [float(x) for x in np.asarray(v)[s:s + self.chunk]] for k, v in params.items()} for s in starts]
         self.evaluations += n
         if self.backend == "local":
-            return [row for c in chunks for row in _run_chunk(self.ref, c, objective, self.nthread)]
+            return [row for c in chunks for row in _run_chunk(self.raw, c, objective, self.nthread)]
         remote = self._ray.remote(num_cpus=1)(_run_chunk)
-        futures = [remote.remote(self.ref, c, objective, 1) for c in chunks]
+        futures = [remote.remote(self.raw, c, objective, 1) for c in chunks]
         return [row for part in self._ray.get(futures) for row in part]
 
     def close(self) -> None:

@@ -351,8 +351,14 @@ def load_raw(name_or_file: str, *, _seen: tuple[str, ...] = ()) -> dict[str, Any
     return raw
 
 
-def load_scenario(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+def resolve_raw(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """The scenario as plain data, includes and overrides applied: what a session file
+    records and a Ray worker receives, so neither needs the files it came from."""
     raw = load_raw(name_or_file)
     for item in overrides:
         apply_override(raw, item)
-    return from_dict(raw)
+    return raw
+
+
+def load_scenario(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    return from_dict(resolve_raw(name_or_file, overrides))
