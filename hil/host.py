@@ -232,11 +232,9 @@ class Host:
         self.events.append(e)
         if self.session is not None:
             self.session.event(t, e)
-        core = self.core
-        t_robot = float(core.log["t"][core.rows - 1]) if core is not None and core.rows else 0.0
         for s in self.sinks:
-            if hasattr(s, "log_event") and core is not None:
-                s.log_event(t_robot, f"{kind}: {text}")
+            if hasattr(s, "log_event"):
+                s.log_event(f"{kind}: {text}")
 
     def _open_link(self) -> Link:
         on_rx = on_tx = None

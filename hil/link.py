@@ -129,8 +129,8 @@ class Link:
         port, dec = self.port, self.decoder
         while not self._closing:
             try:
-                n = port.in_waiting if hasattr(port, "in_waiting") else 0
-                data = port.read(n or 1)
+                # what has arrived, or block (up to the timeout) for the next byte
+                data = port.read(port.in_waiting or 1)
             except (serial.SerialException, OSError, TypeError, AttributeError) as e:
                 if not self._closing:
                     self.error = f"read failed: {_reason(e)}"

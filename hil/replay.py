@@ -73,8 +73,7 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
                 in_control = False
             for s in sinks:  # as the live host logged them
                 if hasattr(s, "log_event"):
-                    t_robot = float(core.log["t"][core.rows - 1]) if core.rows else 0.0
-                    s.log_event(t_robot, f"{what}: {item.get('text', '')}")
+                    s.log_event(f"{what}: {item.get('text', '')}")
             continue
         m = item.message
         if isinstance(m, P.GainsAck):

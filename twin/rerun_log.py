@@ -388,16 +388,17 @@ class RerunSink:
             urls.append(url)
         if tg.serve:
             host = tg.bind
+            # a wildcard bind is reached, and shown to the user, through loopback
+            local = "127.0.0.1" if host in ("0.0.0.0", "::") else host
             for port, what in ((tg.grpc_port, "gRPC"), (tg.web_port, "web")):
-                if _listening(host if host not in ("0.0.0.0", "::") else "127.0.0.1", port, 0.2) is None:
+                if _listening(local, port, 0.2) is None:
                     raise SinkError(f"--serve: the {what} port {port} is already in use; pick another with "
                                     f"--{'grpc' if what == 'gRPC' else 'web'}-port")
             self._procs.append(_start_rerun_process(
                 ["--serve-web", "--bind", host, "--port", str(tg.grpc_port), "--web-viewer-port", str(tg.web_port)],
-                "127.0.0.1" if host in ("0.0.0.0", "::") else host, tg.grpc_port, "--serve", detach=False))
-            shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-            grpc = f"rerun+http://{shown}:{tg.grpc_port}/proxy"
-            self.serve_url = f"http://{shown}:{tg.web_port}/?url={grpc}"
+                local, tg.grpc_port, "--serve", detach=False))
+            grpc = f"rerun+http://{local}:{tg.grpc_port}/proxy"
+            self.serve_url = f"http://{local}:{tg.web_port}/?url={grpc}"
             urls.append(grpc)
         for url in dict.fromkeys(urls):  # --spawn and --connect may name the same viewer
             sinks.append(rr.GrpcSink(url))
@@ -553,16 +554,16 @@ class RerunSink:
         for name, col, kind in self._timelines:
             self.rec.set_time(name, **{kind: float(log[col][k])})
 
-    def log_event(self, t: float, text: str, *, level: str = "WARN") -> None:
-        """A link event (HIL: a gap, a reconnect, a watchdog trip) at time t."""
+    def log_event(self, text: str, *, level: str = "WARN") -> None:
+        """A link event (HIL: a gap, a reconnect, a watchdog trip), at the last row's time."""
         sim = self._sim
         if sim is None:
             return
-        k = max(0, min(sim.rows - 1, round(t * sim.control_rate_hz)))
         if sim.rows:
-            self._set_time(sim.log, k, t)
+            k = sim.rows - 1
+            self._set_time(sim.log, k, float(sim.log["t"][k]))
         else:
-            self.rec.set_time(TIMELINE, duration=t)
+            self.rec.set_time(TIMELINE, duration=0.0)
         self.rec.log(self.paths.link_events, rr.TextLog(text, level=getattr(rr.TextLogLevel, level)))
 
     def _log_floor(self, sim: Simulation) -> None:
