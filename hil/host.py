@@ -167,6 +167,9 @@ class HostCore:
         mujoco.mj_kinematics(self.model, self.data)
 
     def _advance_shadow(self, t: float, wl: float, wr: float) -> tuple[float, float, float, float, float]:
+        """Step the shadow to the robot's sample at t, then give it the new setpoints as
+        the robot gets them: its tick at t ran with the old ones (the TELEMETRY of t goes
+        out after that tick), and a COMMAND answering it takes effect from the next."""
         sh = self.shadow
         if sh is None:
             return (math.nan,) * 5
@@ -174,9 +177,12 @@ class HostCore:
         while self._shadow_ticks * dt < t - 1e-9:
             sh.tick(self._shadow_ticks * dt)
             self._shadow_ticks += 1
-        sx, sy, sth = sh.true_pose()
+        sx, sy, sth = sh.true_pose()  # the state the robot's encoders sampled at t
+        if self._shadow_ticks * dt < t + 1e-9:  # the robot's tick at t
+            sh.tick(self._shadow_ticks * dt)
+            self._shadow_ticks += 1
         fw = sh.firmware
-        swl, swr = fw.measured_rad_s
+        swl, swr = fw.measured_rad_s  # from that tick's sample, as the TELEMETRY's
         fw.command(wl, wr, now_s=t)
         return sx, sy, sth, swl, swr
 
