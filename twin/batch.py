@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 from typing import Any
 
@@ -274,8 +274,6 @@ class BatchRun:
         col = {c: np.ascontiguousarray(v[:, i]) for c, v in log.items()}
         fw = SimpleNamespace(config=SimpleNamespace(kp=float(p["kp"][i]), ki=float(p["ki"][i]),
                                                     kd=self.scenario.kd or 0.0))
-        from dataclasses import replace
-
         sc = replace(self.scenario, K1=float(p["K1"][i]), K2=float(p["K2"][i]))
         return SimpleNamespace(scenario=sc, log=col, rows=rows, firmware=fw, robot=self.robot,
                                timestep_s=self.timestep_s, firmware_rate_hz=self.firmware_rate_hz,

@@ -375,8 +375,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         try:
             sim, res = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
         except BaseException:
-            if sink is not None:
-                sink.close(complete=False)
+            RunOutputs(sink=sink).abort()
             raise
         results[name] = (sim, res)
         if out is not None:

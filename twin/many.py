@@ -86,6 +86,7 @@ class Runner:
     nthread: int = 0
     evaluations: int = 0
     _ray: Any = field(default=None, repr=False)
+    _remote: Any = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.backend not in ("local", "ray"):
@@ -105,6 +106,7 @@ class Runner:
                     raise ScenarioError(f"cannot reach the Ray cluster at {self.address or 'a new local one'}: "
                                         f"{str(e).splitlines()[0]}") from None
             self._ray = ray
+            self._remote = ray.remote(num_cpus=1)(_run_chunk)  # registered once, not per generation
         self.scenario = from_dict(copy.deepcopy(self.raw))  # checks it here, before any work is sent
 
     def run(self, params: dict[str, np.ndarray], objective: str | None = None) -> list[dict]:
@@ -114,8 +116,7 @@ class Runner:
         self.evaluations += n
         if self.backend == "local":
             return [row for c in chunks for row in _run_chunk(self.raw, c, objective, self.nthread)]
-        remote = self._ray.remote(num_cpus=1)(_run_chunk)
-        futures = [remote.remote(self.raw, c, objective, 1) for c in chunks]
+        futures = [self._remote.remote(self.raw, c, objective, 1) for c in chunks]
         return [row for part in self._ray.get(futures) for row in part]
 
     def close(self) -> None:
