@@ -43,9 +43,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from twin.firmware import Firmware, FirmwareConfig
+from twin.config import divides, resolve
+from twin.errors import ScenarioError
+from twin.firmwares import make_firmware
 from twin.model import load_robot
-from twin.plant import Plant, divides
+from twin.plant import Plant
 from twin.scenario import Scenario
 
 from . import protocol as P
@@ -172,27 +174,24 @@ class _Counters:
 class Emulator:
     def __init__(self, scenario: Scenario, options: EmulatorOptions, *, port: RawPort | None = None) -> None:
         if not (math.isfinite(options.speed) and options.speed > 0):
-            raise ValueError(f"--speed must be > 0, got {options.speed:g}")
+            raise ScenarioError(f" must be > 0, got {options.speed:g}", arg="speed")
         for name in ("drop", "corrupt"):
             v = getattr(options, name)
             if not 0.0 <= v <= 1.0:
-                raise ValueError(f"--{name} must be a fraction in [0, 1], got {v:g}")
+                raise ScenarioError(f" must be a fraction in [0, 1], got {v:g}", arg=name)
         self.scenario = sc = scenario
         self.options = opt = options
         self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
         num = self.robot.numerics
-        fw_rate = opt.firmware_rate_hz or sc.firmware_rate_hz or num["firmware_rate_hz"]
-        tel_rate = opt.telemetry_rate_hz or sc.control_rate_hz or num["control_rate_hz"]
+        over = {k: v for k, v in (("rate_hz", opt.firmware_rate_hz), ("watchdog_s", opt.watchdog_s)) if v}
+        cfg = resolve(sc, self.robot, control_rate_hz=opt.telemetry_rate_hz, firmware_overrides=over)
+        fw_rate, tel_rate = cfg.firmware_rate_hz, cfg.control_rate_hz
         every = divides(fw_rate, tel_rate)
         if every is None:
             raise ValueError(f"the telemetry rate must divide the firmware rate, got {tel_rate:g} Hz "
                              f"for {fw_rate:g} Hz")
-        cfg = FirmwareConfig(
-            encoder_cpr=self.robot.encoder_cpr, rate_hz=fw_rate, supply_voltage_v=num["supply_voltage_v"],
-            watchdog_s=opt.watchdog_s or sc.watchdog_s or num["watchdog_s"],
-            **{k: v for k, v in (("kp", sc.kp), ("ki", sc.ki), ("kd", sc.kd)) if v is not None},
-        )
-        self.firmware = Firmware(cfg)
+        self.config = cfg
+        self.firmware = make_firmware(cfg.firmware)
         self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
         self.telemetry_rate_hz = tel_rate
         self.ticks_per_telemetry = every
@@ -222,7 +221,7 @@ class Emulator:
 
     def run(self) -> Injected:
         opt = self.options
-        dt = 1.0 / self.firmware.config.rate_hz
+        dt = self.firmware.config.period_s
         wall_per_tick = dt / opt.speed
         start = time.perf_counter()
         k = 0
@@ -406,7 +405,7 @@ class Emulator:
         if self._silent():
             return
         fw, c = self.firmware, self.counters
-        status = fw.status | (P.STATUS_COMMAND_REJECTED if c.rejected else 0)
+        status = wire_status(fw) | (P.STATUS_COMMAND_REJECTED if c.rejected else 0)
         c.rejected = False
         msg = P.Telemetry(
             robot_time_us=round(t * 1e6), counts_left=_i32(fw.counts[0]), counts_right=_i32(fw.counts[1]),
@@ -435,6 +434,12 @@ class Emulator:
         now = time.perf_counter()
         while self._delayed and self._delayed[0][0] <= now:
             self._write(self._delayed.pop(0)[1])
+
+
+def wire_status(fw) -> int:
+    """The firmware's state as TELEMETRY's status bits: the firmware reports, the wire maps."""
+    return ((P.STATUS_ARMED if fw.armed else 0) | (P.STATUS_WATCHDOG if fw.watchdog_tripped else 0)
+            | (P.STATUS_SAT_LEFT if fw.saturated[0] else 0) | (P.STATUS_SAT_RIGHT if fw.saturated[1] else 0))
 
 
 def _flip_nonzero(b: bytearray, rng) -> bytes:

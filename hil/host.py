@@ -20,9 +20,9 @@ reproduces the live run's numbers. Beside the law, the core keeps two twins:
   robot times; its predicted wheel speeds and pose beside the measured ones, and their
   difference, show where the robot stops behaving like its model.
 
-The log has `twin.sim.COLUMNS` (with x, y, theta the odometry pose, since a real robot's
-true pose is unknown to the PC; the `*_true` wheel speeds hold the measured ones) plus
-`HIL_COLUMNS`.
+The record has `twin.record.COLUMNS` (with x, y, theta the odometry pose, since a real
+robot's true pose is unknown to the PC; the `*_true` wheel speeds hold the measured
+ones) plus `HilExtra`.
 """
 
 from __future__ import annotations
@@ -33,29 +33,45 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
 
-from controllers.tracking import TrackingState, tracking_step
+from twin.config import resolve
 from twin.errors import TwinError
-from twin.firmware import Firmware, FirmwareConfig
+from twin.firmwares import make_firmware
 from twin.metrics import compute_metrics
 from twin.model import load_robot
 from twin.plant import Plant
+from twin.record import COLUMNS, RunRecord
 from twin.scenario import Scenario
-from twin.sim import COLUMNS, Result, tracking_params
+from twin.sim import Result
+from twin.step import ControlParams, ControlState, Observation, control_step
 
 from . import protocol as P
 from .link import Link, LinkError
 from .session import SessionWriter
 
-HIL_EXTRA = (
-    "robot_time_s", "wall_time_s", "status",
-    "x_shadow", "y_shadow", "theta_shadow", "wL_shadow", "wR_shadow", "div_pos", "div_wL", "div_wR",
-)
+
+class HilExtra(NamedTuple):
+    """The HIL row's columns beyond a sim's: the robot's clock, the host's, the status
+    bits, the shadow twin's prediction and its divergence from the robot."""
+
+    robot_time_s: float
+    wall_time_s: float
+    status: float
+    x_shadow: float
+    y_shadow: float
+    theta_shadow: float
+    wL_shadow: float
+    wR_shadow: float
+    div_pos: float
+    div_wL: float
+    div_wR: float
+
+
+HIL_EXTRA = HilExtra._fields
 HIL_COLUMNS = COLUMNS + HIL_EXTRA
 
 
@@ -69,19 +85,20 @@ class LinkFailure(TwinError):
     exit_code = 1
 
 
-def _wrap_delta(a: int, b: int) -> int:
-    """a - b for wrapping i32 encoder counters."""
-    return ((a - b + 2**31) % 2**32) - 2**31
+def firmware_settings(info: P.Info) -> dict[str, Any]:
+    """What the robot's INFO says of its firmware, as `[firmware]` keys of the paper's kind."""
+    return {"encoder_cpr": info.encoder_cpr, "rate_hz": float(info.firmware_rate_hz),
+            "watchdog_s": max(info.watchdog_ms, 1) / 1e3, "kp": info.kp, "ki": info.ki, "kd": info.kd}
 
 
 class HostCore:
-    """The host's computation, frame by frame. Duck-types `twin.sim.Simulation` for the
-    Rerun sink and `compute_metrics` (scenario, robot, model, data, log, rows, rates)."""
+    """The host's computation, frame by frame: `on_telemetry` runs `twin.step.control_step`
+    and fills a `twin.record.RunRecord` (`record`), which metrics and Rerun read."""
 
     FINISHED = object()
 
     def __init__(self, scenario: Scenario, info: P.Info, *, duration_s: float, wall_t0: float = 0.0,
-                 start_on_armed: bool = True, shadow: bool = True) -> None:
+                 start_on_armed: bool = True, shadow: bool = True, source: str = "hil") -> None:
         self.scenario = sc = scenario
         self.info = info
         self.duration_s = duration_s
@@ -90,73 +107,90 @@ class HostCore:
         self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
         self.model, self.data = self.robot.model, self.robot.data
         self.robot.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        num = self.robot.numerics
-        self.control_rate_hz = float(info.telemetry_rate_hz)
-        self.firmware_rate_hz = float(info.firmware_rate_hz)
-        self.timestep_s = float(self.model.opt.timestep)
-        self.supply_v = num["supply_voltage_v"]
+        # the robot's INFO, not the scenario, says how it runs
+        self.config = cfg = resolve(sc, self.robot, control_rate_hz=float(info.telemetry_rate_hz),
+                                    firmware_overrides=firmware_settings(info))
+        self.control_rate_hz = cfg.control_rate_hz
+        self.supply_v = cfg.firmware.supply_voltage_v
         self.cpr = info.encoder_cpr
-        self.tracking = tracking_params(self.robot, sc)
-        self.firmware = SimpleNamespace(config=SimpleNamespace(kp=info.kp, ki=info.ki, kd=info.kd))
-        self.timelines = (("robot_time", "robot_time_s", "duration"), ("wall_time", "wall_time_s", "timestamp"))
+        # a HIL host has no ground truth: the law always runs on odometry
+        self.params = ControlParams(cfg.tracking, 2.0 * math.pi / self.cpr, truth=False)
         n = math.ceil(duration_s * self.control_rate_hz) + 2
-        self.table = np.full((n, len(HIL_COLUMNS)), np.nan)
-        self.log = {c: self.table[:, i] for i, c in enumerate(HIL_COLUMNS)}
-        self.rows = 0
-        self.t0_us: int | None = None
-        self._counts_prev = (0, 0)
-        self.state = TrackingState(sc.x0_m, sc.y0_m, sc.theta0_rad)
         self.shadow: Plant | None = None
         if shadow:
             srobot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-            cfg = FirmwareConfig(encoder_cpr=info.encoder_cpr, rate_hz=float(info.firmware_rate_hz),
-                                 supply_voltage_v=self.supply_v, watchdog_s=max(info.watchdog_ms, 1) / 1e3,
-                                 kp=info.kp, ki=info.ki, kd=info.kd)
-            self.shadow = Plant(srobot, Firmware(cfg), seed=sc.seed)
+            self.shadow = Plant(srobot, make_firmware(cfg.firmware), seed=sc.seed)
             self.shadow.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
             self._shadow_ticks = 0
+        self.record = RunRecord.empty(
+            sc, n, columns=HIL_COLUMNS, timestep_s=cfg.timestep_s, firmware_rate_hz=cfg.firmware_rate_hz,
+            control_rate_hz=cfg.control_rate_hz, gains=cfg.gains(), limits=cfg.limits,
+            firmware_kind=cfg.firmware.kind, model=self.model, data=self.data,
+            shadow_model=self.shadow.model if self.shadow else None,
+            shadow_data=self.shadow.data if self.shadow else None,
+            timelines=(("robot_time", "robot_time_s", "duration"), ("wall_time", "wall_time_s", "timestamp")),
+            source=source)
+        self.log = self.record.log
+        self.t0_us: int | None = None
+        self.state: ControlState | None = None
         q = self.robot
         self._q0 = q.chassis_qpos
         self._ql, self._qr = q.left.qpos, q.right.qpos
 
+    @property
+    def rows(self) -> int:
+        return self.record.rows
+
     def set_gains(self, kp: float, ki: float, kd: float) -> None:
-        """The robot acknowledged new gains: the shadow's firmware takes them too."""
-        self.firmware.config = SimpleNamespace(kp=kp, ki=ki, kd=kd)
+        """The robot acknowledged new gains: the record and the shadow's firmware take them."""
+        self.record.gains.update(kp=kp, ki=ki, kd=kd)
         if self.shadow is not None:
             self.shadow.firmware.set_gains(kp, ki, kd)
 
+    def on_frame(self, message: P.Message, *, host_time_s: float) -> tuple[float, float] | object | None:
+        """The one per-frame function of the live host and of replay: GAINS_ACK updates the
+        gains, TELEMETRY runs the step; what to send back (or None, or FINISHED) is
+        returned. Other messages are the link's business. `publish` then shows the new
+        row to the sinks (the live host does so after its COMMAND is on the wire)."""
+        if isinstance(message, P.GainsAck):
+            self.set_gains(message.kp, message.ki, message.kd)
+            return None
+        if not isinstance(message, P.Telemetry):
+            return None
+        return self.on_telemetry(message, host_time_s=host_time_s)
+
+    def publish(self, sinks) -> None:
+        for s in sinks:
+            s.on_step(self.record, self.record.rows - 1)
+
     def on_telemetry(self, tel: P.Telemetry, *, host_time_s: float) -> tuple[float, float] | object | None:
         """One frame: (w_left, w_right) to send, None before the run starts, or FINISHED."""
+        sc, run = self.scenario, self.record
         if self.t0_us is None:
             if self.start_on_armed and not tel.status & P.STATUS_ARMED:
                 return None
             self.t0_us = tel.robot_time_us
-            self._counts_prev = (tel.counts_left, tel.counts_right)
+            self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad,
+                                            counts=(tel.counts_left, tel.counts_right))
         t = (tel.robot_time_us - self.t0_us) * 1e-6
-        if t > self.duration_s + 0.5 / self.control_rate_hz or self.rows >= len(self.table):
+        if t > self.duration_s + 0.5 / self.control_rate_hz or run.rows >= len(run.table):
             return self.FINISHED
+        supply = self.supply_v
+        obs = Observation(wL_meas=tel.w_left, wR_meas=tel.w_right, wL_true=tel.w_left, wR_true=tel.w_right,
+                          duty_L=tel.duty_left, duty_R=tel.duty_right, volt_L=tel.duty_left * supply,
+                          volt_R=tel.duty_right * supply)
+        ref = sc.trajectory.sample(t, unwrap=False)
+        rec, self.state = control_step(t, ref, tel.counts_left, tel.counts_right, obs, self.state, self.params)
+        # the robot's pose is its odometry: the PC knows no other
+        rec = rec._replace(x=rec.x_odom, y=rec.y_odom, theta=rec.theta_odom)
         k = 2.0 * math.pi / self.cpr
-        dl = _wrap_delta(tel.counts_left, self._counts_prev[0]) * k
-        dr = _wrap_delta(tel.counts_right, self._counts_prev[1]) * k
-        self._counts_prev = (tel.counts_left, tel.counts_right)
-        ref = self.scenario.trajectory.sample(t, unwrap=False)
-        sp, self.state = tracking_step(ref, dl, dr, self.state, self.tracking)
-        st, law = self.state, sp.law
-        self._mirror(st.x, st.y, st.theta, tel.counts_left * k, tel.counts_right * k)
-        shadow = self._advance_shadow(t, sp.w_left, sp.w_right)
-        sx, sy, sth, swl, swr = shadow
-        self.table[self.rows] = (
-            t, ref.x, ref.y, ref.theta, st.x, st.y, st.theta, st.x, st.y, st.theta,
-            math.nan, math.nan, math.nan, math.nan, math.nan, law.X1, law.X2, law.X3, law.V, law.Vdot,
-            law.v1_raw, law.omega1_raw, law.v1, law.omega1, float(law.held), sp.wheel_scale,
-            sp.w_left, sp.w_right, tel.w_left, tel.w_right, tel.w_left, tel.w_right,
-            tel.duty_left, tel.duty_right, tel.duty_left * self.supply_v, tel.duty_right * self.supply_v,
-            math.nan, math.nan,
-            tel.robot_time_us * 1e-6, self.wall_t0 + host_time_s, float(tel.status),
-            sx, sy, sth, swl, swr, math.hypot(sx - st.x, sy - st.y), swl - tel.w_left, swr - tel.w_right,
-        )
-        self.rows += 1
-        return sp.w_left, sp.w_right
+        self._mirror(rec.x, rec.y, rec.theta, tel.counts_left * k, tel.counts_right * k)
+        sx, sy, sth, swl, swr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd)
+        extra = HilExtra(tel.robot_time_us * 1e-6, self.wall_t0 + host_time_s, float(tel.status),
+                         sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - tel.w_left,
+                         swr - tel.w_right)
+        run.append((*rec, *extra))
+        return rec.wL_cmd, rec.wR_cmd
 
     def _mirror(self, x: float, y: float, theta: float, ql: float, qr: float) -> None:
         qp = self.data.qpos
@@ -173,13 +207,13 @@ class HostCore:
         sh = self.shadow
         if sh is None:
             return (math.nan,) * 5
-        dt = 1.0 / sh.firmware_rate_hz
+        dt = sh.firmware_period_s
         while self._shadow_ticks * dt < t - 1e-9:
-            sh.tick(self._shadow_ticks * dt)
+            sh.tick()
             self._shadow_ticks += 1
         sx, sy, sth = sh.true_pose()  # the state the robot's encoders sampled at t
         if self._shadow_ticks * dt < t + 1e-9:  # the robot's tick at t
-            sh.tick(self._shadow_ticks * dt)
+            sh.tick()
             self._shadow_ticks += 1
         fw = sh.firmware
         swl, swr = fw.measured_rad_s  # from that tick's sample, as the TELEMETRY's
@@ -187,8 +221,9 @@ class HostCore:
         return sx, sy, sth, swl, swr
 
     def result(self, *, wall_time_s: float) -> Result:
-        metrics = compute_metrics(self, wall_time_s=wall_time_s)
-        n = self.rows
+        run = self.record
+        metrics = compute_metrics(run, wall_time_s=wall_time_s)
+        n = run.rows
         if n and self.shadow is not None:
             metrics["shadow"] = {
                 "position_divergence_final_m": float(self.log["div_pos"][n - 1]),
@@ -197,6 +232,20 @@ class HostCore:
                     np.concatenate([self.log["div_wL"][:n], self.log["div_wR"][:n]]) ** 2))),
             }
         return Result(self.scenario, self.log, metrics, wall_time_s)
+
+
+@dataclass
+class _Watch:
+    """The live loop's memory between frames: arming, lateness, stale commands."""
+
+    period_s: float
+    arm_pending: bool
+    last_arm_sent: float = -1.0
+    last_rx: float | None = None
+    late: bool = False
+    stale_prev: int | None = None
+    stale_rising: int = 0
+    started: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -238,9 +287,8 @@ class Host:
         self.events.append(e)
         if self.session is not None:
             self.session.event(t, e)
-        for s in self.sinks:
-            if hasattr(s, "log_event"):
-                s.log_event(f"{kind}: {text}")
+        for s in self.sinks:  # HIL sinks take events too (twin.sim.Sink plus log_event)
+            s.log_event(f"{kind}: {text}")
 
     def _open_link(self) -> Link:
         on_rx = on_tx = None
@@ -327,107 +375,105 @@ class Host:
                 self._set_gains(*opt.gains)
             self._ping(5)
             for s in self.sinks:
-                s.on_start(core)
+                s.on_start(core.record)
             self._loop(core)
             wall = time.perf_counter() - self._perf0
             result = core.result(wall_time_s=wall)
             result.metrics["link"] = self._link_summary()
             for s in self.sinks:
-                s.on_finish(core, result)
+                s.on_finish(core.record, result)
             return result
         finally:
             self._shutdown()
 
     def _loop(self, core: HostCore) -> None:
+        """Frames in, commands out, until the run's duration or a failure: per frame, the
+        link's housekeeping (`_watch`), the core's step, the COMMAND, the sinks."""
         opt = self.opt
-        link = self.link
-        period = 1.0 / core.control_rate_hz
-        arm_pending = not opt.passive
-        last_arm_sent = -1.0
-        last_rx: float | None = None
-        late = False
-        stale_prev: int | None = None
-        stale_rising = 0
-        link.mark(lambda: self._event("control_start", "the host loop takes over"))
-        if arm_pending:
-            link.send(P.Command(0.0, 0.0, P.ENABLE | P.ARM))
-            last_arm_sent = time.perf_counter()
-        started = time.perf_counter()
+        w = _Watch(period_s=1.0 / core.control_rate_hz, arm_pending=not opt.passive)
+        self.link.mark(lambda: self._event("control_start", "the host loop takes over"))
+        if w.arm_pending:
+            self._send_arm(w)
+        w.started = time.perf_counter()
         while True:
-            dropped_before = link.decoder.stats.bytes_dropped
-            item = link.recv(timeout_s=opt.telemetry_timeout_s)
+            dropped_before = self.link.decoder.stats.bytes_dropped
+            item = self.link.recv(timeout_s=opt.telemetry_timeout_s)
             if item is None:
-                junk = link.decoder.stats.bytes_dropped - dropped_before
-                if link.error:
-                    cause = f"the port went away ({link.error})"
-                elif junk:
-                    cause = (f"no valid frame for {opt.telemetry_timeout_s * 1e3:.0f} ms, only garbage "
-                             f"({junk} bytes dropped: wrong baud rate, or not this protocol?)")
-                else:
-                    cause = f"no telemetry for {opt.telemetry_timeout_s * 1e3:.0f} ms"
-                if not self._recover(cause):
-                    raise LinkFailure(f"{cause} on {opt.port}")
-                link = self.link
-                arm_pending, last_rx, late = not opt.passive, None, False
-                link.send(P.Command(0.0, 0.0, P.ENABLE | P.ARM))
-                last_arm_sent = time.perf_counter()
+                self._silence(w, self.link.decoder.stats.bytes_dropped - dropped_before)
                 continue
             t_rx, frame = item
             m = frame.message
-            if isinstance(m, P.GainsAck):
-                core.set_gains(m.kp, m.ki, m.kd)
-                continue
             if isinstance(m, P.Pong):
-                link.rtt_s.append(t_rx - m.token * 1e-6)
+                self.link.rtt_s.append(t_rx - m.token * 1e-6)
                 continue
-            if not isinstance(m, P.Telemetry):
-                continue
-            if last_rx is not None and t_rx - last_rx > 3 * period:
-                if not late:
-                    self.late_warnings += 1
-                    self._event("warning", f"telemetry late by {(t_rx - last_rx) * 1e3:.1f} ms "
-                                           f"({(t_rx - last_rx) / period:.1f} periods)")
-                late = True
-            else:
-                late = False
-            last_rx = t_rx
-            if stale_prev is not None and m.stale_commands != stale_prev:
-                stale_rising += 1
-                if stale_rising >= 5:
-                    # our COMMANDs keep reading as old: the robot's window is off (a garbled
-                    # frame with a far-ahead seq got through); HELLO resets it
-                    link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-                    self._event("warning", "the robot keeps rejecting commands as stale; sent HELLO")
-                    stale_rising = 0
-            else:
-                stale_rising = 0
-            stale_prev = m.stale_commands
-            armed = bool(m.status & P.STATUS_ARMED)
-            if armed:
-                arm_pending = False
-            elif not opt.passive and core.t0_us is not None and not arm_pending:
-                arm_pending = True
-                self._event("watchdog", "the robot reports itself disarmed"
-                            + (" by its watchdog" if m.status & P.STATUS_WATCHDOG else "") + "; re-arming")
-            if core.t0_us is None and not opt.passive and time.perf_counter() - started > opt.handshake_timeout_s:
-                raise LinkFailure(f"the robot on {opt.port} did not arm within {opt.handshake_timeout_s:g} s")
-            out = core.on_telemetry(m, host_time_s=t_rx - self._perf0)
+            if isinstance(m, P.Telemetry):
+                self._watch(w, m, t_rx, core)
+            out = core.on_frame(m, host_time_s=t_rx - self._perf0)
             if out is HostCore.FINISHED:
                 return
             if out is None:
-                if arm_pending and time.perf_counter() - last_arm_sent > 0.05:
-                    link.send(P.Command(0.0, 0.0, P.ENABLE | P.ARM))  # the first one may have been lost
-                    last_arm_sent = time.perf_counter()
+                if w.arm_pending and isinstance(m, P.Telemetry) and time.perf_counter() - w.last_arm_sent > 0.05:
+                    self._send_arm(w)  # the first one may have been lost
                 continue
             if not opt.passive:
-                flags = P.ENABLE | (P.ARM if arm_pending else 0)
+                flags = P.ENABLE | (P.ARM if w.arm_pending else 0)
                 try:
-                    link.send(P.Command(out[0], out[1], flags))
+                    self.link.send(P.Command(out[0], out[1], flags))
                 except LinkError:
                     continue  # the next recv reports the port's fate
                 self.latency_s.append(time.perf_counter() - t_rx)
-            for s in self.sinks:
-                s.on_step(core, core.rows - 1)
+            core.publish(self.sinks)
+
+    def _send_arm(self, w: _Watch) -> None:
+        self.link.send(P.Command(0.0, 0.0, P.ENABLE | P.ARM))
+        w.last_arm_sent = time.perf_counter()
+
+    def _silence(self, w: _Watch, junk: int) -> None:
+        """No frame within the telemetry timeout: reconnect (with --reconnect) or fail."""
+        opt, link = self.opt, self.link
+        if link.error:
+            cause = f"the port went away ({link.error})"
+        elif junk:
+            cause = (f"no valid frame for {opt.telemetry_timeout_s * 1e3:.0f} ms, only garbage "
+                     f"({junk} bytes dropped: wrong baud rate, or not this protocol?)")
+        else:
+            cause = f"no telemetry for {opt.telemetry_timeout_s * 1e3:.0f} ms"
+        if not self._recover(cause):
+            raise LinkFailure(f"{cause} on {opt.port}")
+        w.arm_pending, w.last_rx, w.late = not opt.passive, None, False
+        self._send_arm(w)
+
+    def _watch(self, w: _Watch, m: P.Telemetry, t_rx: float, core: HostCore) -> None:
+        """What a TELEMETRY frame says about the link and the robot, before the step."""
+        if w.last_rx is not None and t_rx - w.last_rx > 3 * w.period_s:
+            if not w.late:
+                self.late_warnings += 1
+                self._event("warning", f"telemetry late by {(t_rx - w.last_rx) * 1e3:.1f} ms "
+                                       f"({(t_rx - w.last_rx) / w.period_s:.1f} periods)")
+            w.late = True
+        else:
+            w.late = False
+        w.last_rx = t_rx
+        if w.stale_prev is not None and m.stale_commands != w.stale_prev:
+            w.stale_rising += 1
+            if w.stale_rising >= 5:
+                # our COMMANDs keep reading as old: the robot's window is off (a garbled
+                # frame with a far-ahead seq got through); HELLO resets it
+                self.link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+                self._event("warning", "the robot keeps rejecting commands as stale; sent HELLO")
+                w.stale_rising = 0
+        else:
+            w.stale_rising = 0
+        w.stale_prev = m.stale_commands
+        opt = self.opt
+        if m.status & P.STATUS_ARMED:
+            w.arm_pending = False
+        elif not opt.passive and core.t0_us is not None and not w.arm_pending:
+            w.arm_pending = True
+            self._event("watchdog", "the robot reports itself disarmed"
+                        + (" by its watchdog" if m.status & P.STATUS_WATCHDOG else "") + "; re-arming")
+        if core.t0_us is None and not opt.passive and time.perf_counter() - w.started > opt.handshake_timeout_s:
+            raise LinkFailure(f"the robot on {opt.port} did not arm within {opt.handshake_timeout_s:g} s")
 
     def _recover(self, cause: str) -> bool:
         """With --reconnect: reopen the port with backoff, handshake again. True if back."""

@@ -58,9 +58,10 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
     if info is None:
         raise SessionError(f"{path} holds no INFO frame from the robot: the handshake never completed")
     core = HostCore(scenario, info, duration_s=float(meta["duration_s"]), wall_t0=float(meta["started_wall"]),
-                    start_on_armed=not meta.get("passive", False), shadow=bool(meta.get("shadow", True)))
+                    start_on_armed=not meta.get("passive", False), shadow=bool(meta.get("shadow", True)),
+                    source="replay")
     for s in sinks:
-        s.on_start(core)
+        s.on_start(core.record)
     in_control = False
     last_t = 0.0
     for kind, t, item in frames:
@@ -72,22 +73,17 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
             elif what == "gap_start":
                 in_control = False
             for s in sinks:  # as the live host logged them
-                if hasattr(s, "log_event"):
-                    s.log_event(f"{what}: {item.get('text', '')}")
+                s.log_event(f"{what}: {item.get('text', '')}")
             continue
         m = item.message
-        if isinstance(m, P.GainsAck):
-            core.set_gains(m.kp, m.ki, m.kd)
-            continue
-        if not in_control or not isinstance(m, P.Telemetry):
-            continue
-        out = core.on_telemetry(m, host_time_s=t)
+        if not in_control and not isinstance(m, P.GainsAck):
+            continue  # gains acknowledged count wherever they came, as they did live
+        out = core.on_frame(m, host_time_s=t)
         if out is HostCore.FINISHED:
             break
         if out is not None:
-            for s in sinks:
-                s.on_step(core, core.rows - 1)
+            core.publish(sinks)
     result = core.result(wall_time_s=last_t)
     for s in sinks:
-        s.on_finish(core, result)
+        s.on_finish(core.record, result)
     return core, result, truncated

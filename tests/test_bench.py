@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from twin.firmware import Firmware, FirmwareConfig
+from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
 from twin.model import load_robot
 from twin.plant import Plant
 
@@ -40,7 +40,7 @@ def test_plant_advance_is_tick_by_tick():
     states = []
     for fast in (False, True):
         robot = load_robot("scene")
-        fw = Firmware(FirmwareConfig())
+        fw = DsPicFirmware(DsPicConfig())
         plant = Plant(robot, fw)
         plant.reset(0.0, 0.0, 0.3)
         for k in range(200):  # 2 s at 100 Hz, two firmware ticks a period

@@ -136,10 +136,15 @@ def test_paper_prints_the_comparison_table(tmp_path, capsys):
 def test_installed_package_finds_its_models_from_any_folder(tmp_path):
     # run outside the source tree: only the installed package (and its package data) is
     # on the path, as for a user after `pip install .`
-    probe = subprocess.run([sys.executable, "-c", "import models, twin; print(models.locate('scene'))"],
+    probe = subprocess.run([sys.executable, "-c", "import twin.model; print(twin.model.locate('scene'))"],
                            cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert probe.returncode == 0, probe.stderr
     assert "site-packages" in probe.stdout or "dist-packages" in probe.stdout, probe.stdout
+    assert "twin/models/diffbot" in probe.stdout, probe.stdout  # package data of the twin
+    # and no generic top-level `models` package beside it
+    generic = subprocess.run([sys.executable, "-c", "import models"], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=60)
+    assert generic.returncode != 0 and "No module named 'models'" in generic.stderr
     run = subprocess.run([sys.executable, "-m", "twin.cli", "sim", "line", "--duration", "1", "--json"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr

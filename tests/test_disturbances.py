@@ -22,7 +22,7 @@ def test_motor_fault_slows_its_wheel_and_is_undone():
     during = (L["t"] > 3.5) & (L["t"] < 5.0)
     assert np.all(np.abs(L["volt_L"][during]) < 1e-9)  # shorted: no voltage reaches it
     assert np.mean(L["wL_true"][during]) < 0.5 * np.mean(L["wR_true"][during])
-    assert sim.voltage_factor == [1.0, 1.0]
+    assert sim.plant.voltage_factor == [1.0, 1.0]
     assert r.metrics["disturbances"][0]["peak_path_error_m"] > 0.01
 
 
@@ -44,7 +44,7 @@ def test_slippery_patch_only_where_it_is():
     sim, r = _run([{"kind": "slippery_floor", "start_s": 0.0, "duration_s": 8.0, "friction": 0.001,
                     "region_m": [0.5, 0.8, -1.0, 1.0]}], duration=8.0)
     # outside the patch the tires keep their grip: friction restored and drift small
-    assert sim.model.geom_friction[sim.wheel_geom[0], 0] == pytest.approx(sim.base_friction[0])
+    assert sim.model.geom_friction[sim.plant.wheel_geom[0], 0] == pytest.approx(sim.plant.base_friction[0])
     L = r.log
     on = (L["x"] > 0.5) & (L["x"] < 0.8)
     slip = L["wL_true"] * 0.0505 - np.gradient(L["x"], L["t"])
@@ -56,7 +56,7 @@ def test_wheel_block_is_released_after_its_window():
     L = r.log
     assert np.max(np.abs(L["wL_true"][(L["t"] > 2.2) & (L["t"] < 3.0)])) < 0.05
     assert np.mean(L["wL_true"][L["t"] > 6.0]) > 2.0
-    assert sim.model.dof_frictionloss[sim.wheel_dof[0]] == sim.base_frictionloss[0]
+    assert sim.model.dof_frictionloss[sim.plant.wheel_dof[0]] == sim.plant.base_frictionloss[0]
     # no lunge: the duty does not stay pinned at its limit after the release (anti-windup)
     after = (L["t"] > 3.5)
     assert np.max(np.abs(L["duty_L"][after])) < 1.0

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.firmware import STATUS_ARMED, STATUS_WATCHDOG, Firmware, FirmwareConfig
+from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
 from twin.model import load_robot
 
 
@@ -17,7 +17,7 @@ def _step_response(setpoint: float, seconds: float = 4.0):
     robot = load_robot("scene")
     m, d = robot.model, robot.data
     rate = robot.numerics["firmware_rate_hz"]
-    fw = Firmware(FirmwareConfig(encoder_cpr=robot.encoder_cpr, rate_hz=rate, supply_voltage_v=12.0))
+    fw = DsPicFirmware(DsPicConfig(encoder_cpr=robot.encoder_cpr, rate_hz=rate, supply_voltage_v=12.0))
     robot.reset()
     n_phys = round(1.0 / rate / m.opt.timestep)
     cpr = robot.encoder_cpr
@@ -49,7 +49,7 @@ def test_paper_pid_step_response_settles_without_overshoot(setpoint, record_prop
 
 
 def test_measured_speed_is_count_difference_at_the_firmware_rate():
-    fw = Firmware(FirmwareConfig(encoder_cpr=6400, rate_hz=200.0))
+    fw = DsPicFirmware(DsPicConfig(encoder_cpr=6400, rate_hz=200.0))
     fw.command(1.0, 1.0, now_s=0.0)
     fw.tick(0, 0, now_s=0.0)
     fw.tick(10, -3, now_s=0.005)
@@ -58,21 +58,21 @@ def test_measured_speed_is_count_difference_at_the_firmware_rate():
 
 
 def test_watchdog_brakes_and_latches_until_armed_again():
-    fw = Firmware(FirmwareConfig(watchdog_s=0.2, rate_hz=200.0))
+    fw = DsPicFirmware(DsPicConfig(watchdog_s=0.2, rate_hz=200.0))
     fw.command(3.0, 3.0, now_s=0.0)
     for k in range(40):  # 0.2 s of ticks, commands stop after t = 0
         duty = fw.tick(0, 0, now_s=k * 0.005)
-    assert fw.status & STATUS_ARMED and duty[0] > 0
+    assert fw.armed and duty[0] > 0
     duty = fw.tick(0, 0, now_s=0.205)
-    assert duty == (0.0, 0.0) and fw.status & STATUS_WATCHDOG and not fw.status & STATUS_ARMED
+    assert duty == (0.0, 0.0) and fw.watchdog_tripped and not fw.armed
     # latched: ticks keep it braked
     assert fw.tick(0, 0, now_s=0.3) == (0.0, 0.0)
     fw.command(3.0, 3.0, now_s=0.31)
-    assert fw.tick(0, 0, now_s=0.31)[0] > 0 and fw.status & STATUS_ARMED
+    assert fw.tick(0, 0, now_s=0.31)[0] > 0 and fw.armed
 
 
 def test_gains_change_at_run_time():
-    fw = Firmware(FirmwareConfig())
+    fw = DsPicFirmware(DsPicConfig())
     fw.command(1.0, 1.0, now_s=0.0)
     fw.tick(0, 0, now_s=0.0)
     a = fw.tick(0, 0, now_s=0.005)[0]

@@ -137,8 +137,12 @@ def test_stale_commands_are_counted_not_applied():
         link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
         link.tx_seq.next_out = 0  # replay an old sequence number
         link.send(P.Command(9.0, 9.0, P.ENABLE))
-        time.sleep(0.1)
-        m = _await(link, P.Telemetry).message
+        # wait for the frame that reports the stale one (older frames may be queued)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            m = _await(link, P.Telemetry).message
+            if m.stale_commands >= 1:
+                break
         assert m.stale_commands >= 1 and m.last_command_seq == 1
 
 

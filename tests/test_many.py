@@ -99,7 +99,7 @@ def test_sweep_on_a_local_ray_cluster_matches_the_local_backend(capsys):
     (["sweep", "circle"], "at least one --vary"),
     (["tune", "circle", "--params", "K1,Kx"], "'Kx' cannot be tuned"),
     (["tune", "circle", "--objective", "speed"], "unknown objective 'speed'"),
-    (["tune", "lissajous"], "without disturbances"),
+    (["sweep", "circle", "--vary", "kd2=0:1"], "unknown parameter 'kd2' (did you mean 'kd'?)"),
 ])
 def test_bad_tune_and_sweep_input_is_one_line(capsys, args, words):
     assert main(args) == 2

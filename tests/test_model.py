@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 
-import models
 from twin.errors import ModelError
-from twin.model import load_robot
+from twin.model import load_robot, locate, models_dir
 
-MODEL_DIR = Path(models.__file__).parent / "diffbot"
+MODEL_DIR = models_dir() / "diffbot"
 
 
 @pytest.mark.parametrize("name", ["scene", "diffbot"])
@@ -118,8 +116,8 @@ def test_a_blocked_wheel_stops_and_the_tire_slips_on_a_slippery_floor():
 
 
 def test_model_lookup_by_name_and_path_and_clear_errors(tmp_path):
-    assert models.locate("scene").name == "scene.xml"
-    assert models.locate(MODEL_DIR / "diffbot.xml").is_file()
+    assert locate("scene").name == "scene.xml"
+    assert locate(MODEL_DIR / "diffbot.xml").is_file()
     with pytest.raises(ModelError, match="did you mean 'scene'"):
         load_robot("scne")
     with pytest.raises(ModelError, match="not found"):

@@ -272,13 +272,43 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_vary(items: Sequence[str], scenario=None) -> dict[str, tuple[float, float]]:
+    """--vary name=low:high items; the names a batch of this scenario's firmware varies."""
+    from .batch import PARAMS
+    from .batch import params as batch_params
+
+    known = batch_params(scenario) if scenario is not None else PARAMS
+    out = {}
+    for item in items:
+        name, sep, rng = item.partition("=")
+        lo_s, sep2, hi_s = rng.partition(":")
+        if not sep or not sep2:
+            raise ScenarioError(f"--vary needs name=low:high, got '{item}'")
+        if name not in known:
+            import difflib
+
+            close = difflib.get_close_matches(name, known, n=1)
+            raise ScenarioError(f"--vary: unknown parameter '{name}'" + (f" (did you mean '{close[0]}'?)" if close
+                                                                          else "") + f"; known: {', '.join(known)}")
+        try:
+            lo, hi = float(lo_s), float(hi_s)
+        except ValueError:
+            raise ScenarioError(f"--vary {name}: low and high must be numbers, got '{rng}'") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ScenarioError(f"--vary {name}: need low <= high, got {lo:g}:{hi:g}")
+        out[name] = (lo, hi)
+    if not out:
+        raise ScenarioError("sweep needs at least one --vary name=low:high")
+    return out
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     import csv
     import json
 
-    from .many import SWEEP_METRICS, parse_vary, sweep
+    from .many import sweep
 
-    vary = parse_vary(args.vary)
+    vary = parse_vary(args.vary, run_scenario(args.scenario, args.set, duration=args.duration))
     out = None
     if args.out:
         from .outputs import prepare_out_dir
@@ -295,9 +325,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         def write_csv(f):
             w = csv.writer(f)
             names = list(vary)
-            w.writerow([*names, *SWEEP_METRICS])
+            w.writerow([*names, *result["metric_names"]])
             for r in result["rows"]:
-                w.writerow([repr(r["params"][n]) for n in names] + [repr(r[m]) for m in SWEEP_METRICS])
+                w.writerow([repr(r["params"][n]) for n in names] + [repr(r[m]) for m in result["metric_names"]])
 
         atomic_write(out / "sweep.csv", write_csv)
         atomic_write(out / "summary.json", lambda f: f.write(json.dumps(
@@ -438,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.set_defaults(func=cmd_paper)
 
     def many_args(q: argparse.ArgumentParser) -> None:
-        q.add_argument("scenario", help="a built-in scenario or a .toml file (no disturbances)")
+        q.add_argument("scenario", help="a built-in scenario or a .toml file (its disturbances act on every robot)")
         q.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
         q.add_argument("--backend", default="local", choices=("local", "ray"),
@@ -465,12 +495,23 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--samples", type=int, default=64, metavar="N", help="number of runs (default 64)")
     w.add_argument("--out", metavar="DIR", help="write sweep.csv (one row per run) and summary.json here")
     w.set_defaults(func=cmd_sweep)
-    # the HIL commands (emulate, hil, replay) live in the hil package, which builds on
-    # twin; loading them here is the CLI's one reach into it
-    from hil.cli import register
+    # commands of packages that build on twin (the HIL ones: emulate, hil, replay,
+    # bench) register themselves through an entry-point group, so twin imports none of them
+    from importlib.metadata import entry_points
 
-    register(sub)
+    for ep in sorted(entry_points(group="twin.commands"), key=lambda e: e.name):
+        ep.load()(sub)
     return p
+
+
+#: library argument names whose flag is not simply --name-with-dashes
+_FLAGS = {"display_rate_hz": "--display-rate", "names": "--params", "telemetry_rate_hz": "--telemetry-rate",
+          "firmware_rate_hz": "--firmware-rate"}
+
+
+def flag_of(arg: str) -> str:
+    """The flag a user types for a library argument (errors name arguments, the CLI flags)."""
+    return _FLAGS.get(arg, "--" + arg.replace("_", "-"))
 
 
 class Terminated(KeyboardInterrupt):
@@ -494,7 +535,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except TwinError as e:
-        print(f"twin: {e}", file=sys.stderr)
+        print(f"twin: {e.render(flag_of)}", file=sys.stderr)
         return getattr(e, "exit_code", 2)
     except KeyboardInterrupt as e:
         how = "terminated" if isinstance(e, Terminated) else "interrupted"

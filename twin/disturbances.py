@@ -6,20 +6,40 @@
     MotorFault(start_s=40.0, duration_s=2.0, wheel="left", voltage_factor=0.5)
     EncoderNoise(start_s=0.0, duration_s=150.0, counts_std=2.0)
 
-Each acts on the live simulation through three calls the loop makes at firmware ticks:
-`start(sim)` when its window opens, `during(sim, t)` every tick while open, `stop(sim)`
-when it closes (which undoes what start did). The classes are frozen configuration; what
-they change lives on the simulation, so one scenario can run many times.
+Each acts on a plant (`twin.plant.Plant`, one robot or a batch of N) through three
+calls the plant makes at firmware ticks: `start(plant)` when its window opens,
+`during(plant, t)` every tick while open, `stop(plant)` when it closes (which undoes what
+start did). What they touch is the `Target` below: model and data arrays indexed from
+the end (`[..., dof]`), so the same code changes one robot's model or every robot's row
+of a batch. The classes are frozen configuration; what they change lives on the plant,
+so one scenario runs many times.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import Any, ClassVar, Protocol
 
-if TYPE_CHECKING:
-    from .sim import Simulation
+import numpy as np
+
+
+class Target(Protocol):
+    """What a disturbance may change. Arrays have a leading robot axis in a batch and
+    none for one robot; per-wheel values are floats or (N,) arrays."""
+
+    dof_frictionloss: np.ndarray  # (nv,) or (N, nv)
+    geom_friction: np.ndarray  # (ngeom, 3) or (N, ngeom, 3)
+    xfrc_applied: np.ndarray  # (nbody, 6) or (N, nbody, 6)
+    geom_xpos: np.ndarray  # (ngeom, 3) or (N, ngeom, 3)
+    wheel_dof: tuple[int, int]
+    wheel_geom: tuple[int, int]
+    chassis_body: int
+    base_frictionloss: tuple[Any, Any]
+    base_friction: tuple[Any, Any]
+    voltage_factor: list[Any]
+    open_circuit: list[Any]
+    encoder_noise_std: list[Any]
 
 _SIDES = ("left", "right")
 
@@ -47,13 +67,13 @@ class Disturbance:
     def describe(self) -> str:
         return f"{self.kind} from {self.start_s:g} s for {self.duration_s:g} s"
 
-    def start(self, sim: Simulation) -> None:
+    def start(self, plant: Target) -> None:
         pass
 
-    def during(self, sim: Simulation, t: float) -> None:
+    def during(self, plant: Target, t: float) -> None:
         pass
 
-    def stop(self, sim: Simulation) -> None:
+    def stop(self, plant: Target) -> None:
         pass
 
 
@@ -81,14 +101,14 @@ class WheelBlock(Disturbance):
         if not self.torque_nm > 0:
             raise ValueError(f"{self.kind}: torque_nm must be > 0, got {self.torque_nm}")
 
-    def start(self, sim: Simulation) -> None:
+    def start(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            dof = sim.wheel_dof[i]
-            sim.model.dof_frictionloss[dof] = sim.base_frictionloss[i] + self.torque_nm
+            dof = plant.wheel_dof[i]
+            plant.dof_frictionloss[..., dof] = plant.base_frictionloss[i] + self.torque_nm
 
-    def stop(self, sim: Simulation) -> None:
+    def stop(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            sim.model.dof_frictionloss[sim.wheel_dof[i]] = sim.base_frictionloss[i]
+            plant.dof_frictionloss[..., plant.wheel_dof[i]] = plant.base_frictionloss[i]
 
 
 @dataclass(frozen=True)
@@ -103,11 +123,11 @@ class Shove(Disturbance):
         if len(self.force_n) != 2 or not all(math.isfinite(f) for f in self.force_n):
             raise ValueError(f"{self.kind}: force_n must be two finite numbers (fx, fy), got {self.force_n}")
 
-    def start(self, sim: Simulation) -> None:
-        sim.data.xfrc_applied[sim.chassis_body, 0:2] = self.force_n
+    def start(self, plant: Target) -> None:
+        plant.xfrc_applied[..., plant.chassis_body, 0:2] = self.force_n
 
-    def stop(self, sim: Simulation) -> None:
-        sim.data.xfrc_applied[sim.chassis_body, 0:2] = 0.0
+    def stop(self, plant: Target) -> None:
+        plant.xfrc_applied[..., plant.chassis_body, 0:2] = 0.0
 
 
 @dataclass(frozen=True)
@@ -127,20 +147,20 @@ class SlipperyFloor(Disturbance):
             if len(r) != 4 or not (r[0] < r[1] and r[2] < r[3]):
                 raise ValueError(f"{self.kind}: region_m must be [x0, x1, y0, y1] with x0 < x1, y0 < y1, got {r}")
 
-    def during(self, sim: Simulation, t: float) -> None:
+    def during(self, plant: Target, t: float) -> None:
         for i in (0, 1):
-            g = sim.wheel_geom[i]
+            g = plant.wheel_geom[i]
             if self.region_m is None:
-                inside = True
-            else:
-                x, y = sim.data.geom_xpos[g, 0], sim.data.geom_xpos[g, 1]
-                x0, x1, y0, y1 = self.region_m
-                inside = x0 <= x <= x1 and y0 <= y <= y1
-            sim.model.geom_friction[g, 0] = self.friction if inside else sim.base_friction[i]
+                plant.geom_friction[..., g, 0] = self.friction
+                continue
+            x, y = plant.geom_xpos[..., g, 0], plant.geom_xpos[..., g, 1]
+            x0, x1, y0, y1 = self.region_m
+            inside = (x0 <= x) & (x <= x1) & (y0 <= y) & (y <= y1)
+            plant.geom_friction[..., g, 0] = np.where(inside, self.friction, plant.base_friction[i])
 
-    def stop(self, sim: Simulation) -> None:
+    def stop(self, plant: Target) -> None:
         for i in (0, 1):
-            sim.model.geom_friction[sim.wheel_geom[i], 0] = sim.base_friction[i]
+            plant.geom_friction[..., plant.wheel_geom[i], 0] = plant.base_friction[i]
 
 
 @dataclass(frozen=True)
@@ -159,15 +179,15 @@ class MotorFault(Disturbance):
         if not 0.0 <= self.voltage_factor <= 1.0:
             raise ValueError(f"{self.kind}: voltage_factor must be in [0, 1], got {self.voltage_factor}")
 
-    def start(self, sim: Simulation) -> None:
+    def start(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            sim.voltage_factor[i] = self.voltage_factor
-            sim.open_circuit[i] = self.open_circuit
+            plant.voltage_factor[i] = self.voltage_factor
+            plant.open_circuit[i] = self.open_circuit
 
-    def stop(self, sim: Simulation) -> None:
+    def stop(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            sim.voltage_factor[i] = 1.0
-            sim.open_circuit[i] = False
+            plant.voltage_factor[i] = 1.0
+            plant.open_circuit[i] = False
 
 
 @dataclass(frozen=True)
@@ -184,13 +204,13 @@ class EncoderNoise(Disturbance):
         if not self.counts_std > 0:
             raise ValueError(f"{self.kind}: counts_std must be > 0, got {self.counts_std}")
 
-    def start(self, sim: Simulation) -> None:
+    def start(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            sim.encoder_noise_std[i] = self.counts_std
+            plant.encoder_noise_std[i] = self.counts_std
 
-    def stop(self, sim: Simulation) -> None:
+    def stop(self, plant: Target) -> None:
         for i in _sides(self.wheel):
-            sim.encoder_noise_std[i] = 0.0
+            plant.encoder_noise_std[i] = 0.0
 
 
 #: kind -> class, for scenario files

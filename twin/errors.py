@@ -1,13 +1,33 @@
 """The exception family: each is a user-facing failure with a one-line message.
 
 The CLI catches `TwinError` once and prints `twin: <message>` with exit code 2.
+
+An error about one argument says which with `arg=` (the library's own name for it,
+`display_rate_hz`, `speed`): the message then opens with that name, and only the CLI,
+which knows its flags, turns the name into the flag the user typed (`--display-rate`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 
 class TwinError(Exception):
     """Base of all user-facing errors."""
+
+    def __init__(self, message: str = "", *, arg: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.arg = arg
+
+    def render(self, name_of: Callable[[str], str] = lambda a: a) -> str:
+        """The one line, with the argument named as `name_of` spells it."""
+        if self.arg is None:
+            return self.message
+        return f"{name_of(self.arg)}{'' if self.message.startswith(' ') else ': '}{self.message.lstrip()}"
+
+    def __str__(self) -> str:
+        return self.render()
 
 
 class ModelError(TwinError):
@@ -29,3 +49,11 @@ class SimulationDiverged(TwinError):
         super().__init__(f"simulation diverged at t = {time_s:.3f} s: {reason}")
         self.time_s = time_s
         self.reason = reason
+
+
+def require(module: str, extra: str, what: str) -> None:
+    """One line naming the extra to install when an optional dependency is missing."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise TwinError(f"{what} needs the '{extra}' extra: pip install 'diffbot-twin[{extra}]'")

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from .batch import PARAMS, BatchRun
-from .errors import ScenarioError
+from .batch import BatchRun
+from .errors import ScenarioError, require
 from .scenario import from_dict
 
 SATURATION_WEIGHT_M_S = 0.5
@@ -59,11 +59,12 @@ def _run_chunk(raw: dict[str, Any], params: dict[str, list[float]], objective: s
                nthread: int) -> list[dict]:
     """One batch: per robot, its metrics (and its objective when asked). Runs anywhere."""
     sc = from_dict(copy.deepcopy(raw))
-    res = BatchRun(sc, {k: np.asarray(v) for k, v in params.items()}, nthread=nthread).run()
+    batch = BatchRun(sc, {k: np.asarray(v) for k, v in params.items()}, nthread=nthread)
+    res = batch.run()
     for m in res.metrics:
         m.pop("wall_time_s", None)
         m.pop("real_time_factor", None)
-    dt = 1.0 / (sc.control_rate_hz or 100.0)
+    dt = 1.0 / batch.control_rate_hz
     out = []
     for i, m in enumerate(res.metrics):
         row = {"metrics": m, "params": {k: float(v[i]) for k, v in res.params.items()}}
@@ -90,14 +91,15 @@ class Runner:
 
     def __post_init__(self) -> None:
         if self.backend not in ("local", "ray"):
-            raise ScenarioError(f"--backend must be local or ray, got '{self.backend}'")
+            raise ScenarioError(f" must be local or ray, got '{self.backend}'", arg="backend")
         if self.chunk < 1:
-            raise ScenarioError(f"--chunk must be >= 1, got {self.chunk}")
+            raise ScenarioError(f" must be >= 1, got {self.chunk}", arg="chunk")
         if self.backend == "ray":
             try:
                 import ray
             except ImportError:
-                raise ScenarioError("--backend ray needs the ray extra: pip install 'diffbot-twin[ray]'") from None
+                raise ScenarioError(" ray needs the ray extra: pip install 'diffbot-twin[ray]'",
+                                    arg="backend") from None
             if not ray.is_initialized():
                 try:
                     ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
@@ -108,6 +110,14 @@ class Runner:
             self._ray = ray
             self._remote = ray.remote(num_cpus=1)(_run_chunk)  # registered once, not per generation
         self.scenario = from_dict(copy.deepcopy(self.raw))  # checks it here, before any work is sent
+
+    def start_gains(self) -> dict[str, float]:
+        """The gains the scenario runs with, resolved as a run resolves them."""
+        from .config import resolve
+        from .model import load_robot
+
+        sc = self.scenario
+        return resolve(sc, load_robot(sc.model, timestep_s=sc.physics_timestep_s)).gains()
 
     def run(self, params: dict[str, np.ndarray], objective: str | None = None) -> list[dict]:
         n = len(next(iter(params.values()))) if params else 1
@@ -149,20 +159,17 @@ def tune(runner: Runner, *, names: Sequence[str] = ("K1", "K2"), budget: int = 4
          seed: int = 1, popsize: int | None = None, progress=None) -> dict[str, Any]:
     """CMA-ES over log(gains), a generation per batch; the scenario's gains are the start
     and the baseline. Returns {"baseline", "best", "evaluations", "generations"}."""
+    require("cma", "tune", "tuning")
     import cma
 
     if objective not in OBJECTIVES:
         raise ScenarioError(f"unknown objective '{objective}'; known: {', '.join(OBJECTIVES)}")
     for name in names:
         if name not in TUNABLE:
-            raise ScenarioError(f"--params: '{name}' cannot be tuned; tunable: {', '.join(TUNABLE)}")
+            raise ScenarioError(f"'{name}' cannot be tuned; tunable: {', '.join(TUNABLE)}", arg="names")
     if budget < 2:
-        raise ScenarioError(f"--budget must be >= 2 evaluations, got {budget}")
-    sc = runner.scenario
-    from .firmware import FirmwareConfig
-
-    start = {"K1": sc.K1, "K2": sc.K2, "kp": sc.kp if sc.kp is not None else FirmwareConfig.kp,
-             "ki": sc.ki if sc.ki is not None else FirmwareConfig.ki}
+        raise ScenarioError(f" must be >= 2 evaluations, got {budget}", arg="budget")
+    start = runner.start_gains()
     x0 = [math.log(start[k]) for k in names]
     lo = [math.log(BOUNDS[k][0]) for k in names]
     hi = [math.log(BOUNDS[k][1]) for k in names]
@@ -225,29 +232,13 @@ SWEEP_METRICS = ("lateral_error_final_m", "lateral_error_mean_last_20s_m", "path
                  "converged_at_s.0.05", "max_wheel_speed_rad_s", "saturated_fraction", "x2_integral_m_s")
 
 
-def parse_vary(items: Sequence[str]) -> dict[str, tuple[float, float]]:
-    out = {}
-    for item in items:
-        name, sep, rng = item.partition("=")
-        lo_s, sep2, hi_s = rng.partition(":")
-        if not sep or not sep2:
-            raise ScenarioError(f"--vary needs name=low:high, got '{item}'")
-        if name not in PARAMS:
-            import difflib
-
-            close = difflib.get_close_matches(name, PARAMS, n=1)
-            raise ScenarioError(f"--vary: unknown parameter '{name}'" + (f" (did you mean '{close[0]}'?)" if close
-                                                                          else "") + f"; known: {', '.join(PARAMS)}")
-        try:
-            lo, hi = float(lo_s), float(hi_s)
-        except ValueError:
-            raise ScenarioError(f"--vary {name}: low and high must be numbers, got '{rng}'") from None
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-            raise ScenarioError(f"--vary {name}: need low <= high, got {lo:g}:{hi:g}")
-        out[name] = (lo, hi)
-    if not out:
-        raise ScenarioError("sweep needs at least one --vary name=low:high")
-    return out
+def sweep_metrics(scenario) -> tuple[str, ...]:
+    """SWEEP_METRICS, then each disturbance's peak path error and recovery time per robot
+    (`disturbances.<i>.<key>`: the order of the scenario's disturbances by start time)."""
+    dist = sorted(scenario.disturbances, key=lambda d: d.start_s)
+    extra = tuple(f"disturbances.{i}.{k}" for i in range(len(dist))
+                  for k in ("peak_path_error_m", "recovered_after_s"))
+    return SWEEP_METRICS + extra
 
 
 def _metric(row: dict, name: str) -> float:
@@ -255,6 +246,9 @@ def _metric(row: dict, name: str) -> float:
         return row["x2_integral_m_s"]
     if name.startswith("converged_at_s."):
         v = row["metrics"]["converged_at_s"][name.split(".", 1)[1]]
+    elif name.startswith("disturbances."):
+        _, i, key = name.split(".", 2)
+        v = row["metrics"]["disturbances"][int(i)][key]
     else:
         v = row["metrics"][name]
     return math.nan if v is None else float(v)
@@ -263,11 +257,12 @@ def _metric(row: dict, name: str) -> float:
 def sweep(runner: Runner, vary: dict[str, tuple[float, float]], *, samples: int, seed: int) -> dict[str, Any]:
     """Uniform samples of the varied parameters (seeded); the distribution of each metric."""
     if samples < 1:
-        raise ScenarioError(f"--samples must be >= 1, got {samples}")
+        raise ScenarioError(f" must be >= 1, got {samples}", arg="samples")
     rng = np.random.default_rng(seed)
-    params = {k: rng.uniform(lo, hi, samples) for k, (lo, hi) in vary.items()}
-    rows = runner.run(params)
-    table = {name: np.array([_metric(r, name) for r in rows]) for name in SWEEP_METRICS}
+    draws = {k: rng.uniform(lo, hi, samples) for k, (lo, hi) in vary.items()}
+    rows = runner.run(draws)
+    names = sweep_metrics(runner.scenario)
+    table = {name: np.array([_metric(r, name) for r in rows]) for name in names}
     conv = table["converged_at_s.0.05"]
     summary = {}
     for name, v in table.items():
@@ -277,4 +272,5 @@ def sweep(runner: Runner, vary: dict[str, tuple[float, float]], *, samples: int,
                          {"median": None, "p05": None, "p95": None})
     return {"samples": samples, "seed": seed, "vary": {k: list(v) for k, v in vary.items()},
             "converged_fraction": float(np.mean(np.isfinite(conv))), "metrics": summary,
-            "rows": [{"params": r["params"], **{n: _metric(r, n) for n in SWEEP_METRICS}} for r in rows]}
+            "metric_names": list(names),
+            "rows": [{"params": r["params"], **{n: _metric(r, n) for n in names}} for r in rows]}

@@ -19,15 +19,14 @@ Definitions (all times in s, distances in m):
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from controllers.lyapunov import tracking_error
 
-if TYPE_CHECKING:
-    from .sim import Simulation
+from .record import RunRecord
 
 CONVERGENCE_THRESHOLDS_M = (0.1, 0.05, 0.02)
 RECOVERY_THRESHOLD_M = 0.05
@@ -107,25 +106,25 @@ def _f(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def fill_truth_errors(sim: Simulation, lo: int, hi: int) -> None:
+def fill_truth_errors(run: RunRecord, lo: int, hi: int) -> None:
     """Fill rows [lo, hi) of the log's truth columns: theta_ref unwrapped, and X1, X2, X3
     (eq. 3) and rho from the true pose. A pure function of each row, so filling in
     slices (live logging) and all at once (metrics) gives the same numbers."""
-    log = sim.log
-    ref = sim.scenario.trajectory.sample(log["t"][lo:hi])
+    log = run.log
+    ref = run.scenario.trajectory.sample(log["t"][lo:hi])
     log["theta_ref"][lo:hi] = ref.theta
     X1, X2, X3 = tracking_error(log["x"][lo:hi], log["y"][lo:hi], log["theta"][lo:hi], ref.x, ref.y, ref.theta)
     log["X1"][lo:hi], log["X2"][lo:hi], log["X3"][lo:hi] = X1, X2, X3
     log["rho"][lo:hi] = np.hypot(X1, X2)
 
 
-def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
+def compute_metrics(run: RunRecord, *, wall_time_s: float) -> dict[str, Any]:
     """Fill the log's truth-derived columns and return the metrics dictionary."""
-    sc = sim.scenario
-    log = sim.log
-    n = sim.rows
+    sc = run.scenario
+    log = run.log
+    n = run.rows
     t = log["t"][:n]
-    fill_truth_errors(sim, 0, n)
+    fill_truth_errors(run, 0, n)
     X1, X2 = log["X1"][:n], log["X2"][:n]
     perr = log["path_error"][:n]
     if np.isnan(perr).any():  # not already filled (by a live sink, or a batch in one query)
@@ -161,10 +160,9 @@ def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
             "recovered_after_s": None if rec_at is None else max(0.0, rec_at - d.end_s),
         })
 
-    fw = sim.firmware.config
     v1r, omr = log["v1_raw"][:n], log["omega1_raw"][:n]
-    num = sim.robot.numerics
-    sat = (np.abs(v1r) > num["v1_max_m_s"]) | (np.abs(omr) > num["omega1_max_rad_s"]) | (log["wheel_scale"][:n] < 1.0)
+    lim = run.limits
+    sat = (np.abs(v1r) > lim.v1_max_m_s) | (np.abs(omr) > lim.omega1_max_rad_s) | (log["wheel_scale"][:n] < 1.0)
     wheels = np.concatenate([log["wL_true"][:n], log["wR_true"][:n]])
     V = log["V"][:n]
     return {
@@ -172,9 +170,10 @@ def compute_metrics(sim: Simulation, *, wall_time_s: float) -> dict[str, Any]:
         "trajectory": sc.trajectory_kind,
         "duration_s": float(sc.duration_s),
         "pose_source": sc.pose_source,
-        "gains": {"K1": sc.K1, "K2": sc.K2, "kp": fw.kp, "ki": fw.ki, "kd": fw.kd},
-        "rates": {"physics_timestep_s": sim.timestep_s, "firmware_rate_hz": sim.firmware_rate_hz,
-                  "control_rate_hz": sim.control_rate_hz},
+        "gains": dict(run.gains),
+        "firmware": run.firmware_kind,
+        "rates": {"physics_timestep_s": run.timestep_s, "firmware_rate_hz": run.firmware_rate_hz,
+                  "control_rate_hz": run.control_rate_hz},
         "lateral_error_final_m": _f(lat[-1]),
         "lateral_error_mean_last_20s_m": _f(np.mean(lat[last20])),
         "lateral_error_max_last_20s_m": _f(np.max(lat[last20])),

@@ -12,15 +12,43 @@ track is the distance between the two wheel bodies; the rest come from
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-import models
-
 from .errors import ModelError
+
+#: short names a user can give instead of a path
+NAMES = {"scene": "diffbot/scene.xml", "diffbot": "diffbot/diffbot.xml"}
+
+
+def models_dir() -> Path:
+    """Where the shipped MJCF lives: installed, package data of twin (`twin/models/`);
+    in a source tree, the repository's `models/` folder beside `twin/`."""
+    here = Path(__file__).resolve().parent
+    for root in (here / "models", here.parent / "models"):
+        if (root / NAMES["scene"]).is_file():
+            return root
+    raise ModelError(f"the twin's models are missing (looked in {here / 'models'} and {here.parent / 'models'}); "
+                     "reinstall the package")
+
+
+def locate(name_or_path: str | Path) -> Path:
+    """The MJCF file for a model name ('scene', 'diffbot') or a path. Raises ModelError."""
+    text = str(name_or_path)
+    if text in NAMES:
+        return models_dir() / NAMES[text]
+    path = Path(text)
+    if path.suffix.lower() == ".xml" or path.exists():
+        if not path.is_file():
+            raise ModelError(f"model file not found: {path}")
+        return path
+    hint = difflib.get_close_matches(text, NAMES, n=1)
+    extra = f" (did you mean '{hint[0]}'?)" if hint else ""
+    raise ModelError(f"unknown model '{text}'{extra}; known: {', '.join(NAMES)}, or a path to an .xml file")
 
 _NUMERICS = (
     "wheel_speed_max_rad_s",
@@ -100,10 +128,7 @@ def _wheel(model: mujoco.MjModel, side: str, path: Path) -> WheelIds:
 
 def load_robot(name_or_path: str | Path = "scene", *, timestep_s: float | None = None) -> Robot:
     """Compile a model by name ('scene', 'diffbot') or path. Raises ModelError."""
-    try:
-        path = models.locate(name_or_path)
-    except FileNotFoundError as e:
-        raise ModelError(str(e)) from None
+    path = locate(name_or_path)
     try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as e:

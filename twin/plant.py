@@ -1,138 +1,274 @@
-"""The robot side of the loop: MuJoCo physics, the firmware beside it, the disturbances.
+"""The robot side of the loop, for one robot or N: MuJoCo physics, the firmware, the disturbances.
 
-    plant = Plant(robot, firmware, disturbances=scenario.disturbances, seed=0)
+    plant = Plant(robot, firmware, disturbances=scenario.disturbances, seed=0)        # one robot
+    plant = Plant(robot, firmware_n, disturbances=..., n=64, model_params={...})      # a batch
     plant.reset(x0, y0, theta0)
-    for j in range(n_ticks):
-        plant.tick(j / firmware_rate_hz)      # disturbances, encoder sample, PIDs, physics
+    plant.advance_steps(n)        # n physics steps, firmware ticks wherever they fall
 
-One `tick(t)` is one firmware period: disturbances whose window holds t act, the
-firmware samples the quantized encoder counts and writes motor voltages, and MuJoCo
-advances the whole number of physics steps in a firmware period (`nstep`, one call).
-The same class runs in `twin sim` (under the host's law in the same process), in `twin
-emulate` (behind a serial port, against the wall clock) and as the HIL shadow (fed the
-setpoints the host sends). What disturbances change lives here (`voltage_factor`,
-`open_circuit`, `encoder_noise_std`, friction baselines), so one scenario runs many times.
+A firmware tick (every `steps_per_tick` physics steps, the firmware's `period_s`) is:
+disturbances whose window holds its time act, the firmware samples the quantized encoder
+counts and writes a duty per wheel, the plant applies duty x supply (x a motor fault's
+voltage factor, or the back-EMF for an open circuit) to the `dcmotor` actuators; MuJoCo
+then advances to the next tick or the end of the call, whichever comes first. So the
+firmware's period need not divide the host's (ROSArduinoBridge's 33 ms PID under a 10 Hz
+host): every clock is a whole number of physics steps.
+
+One robot (`n=None`) runs on an `MjData` with `mj_step` and Python floats: the fast path
+of `twin sim`, which binds what it reads once per call. N robots run on
+`mujoco.batch.Batch` (bit-identical to one MjData per robot) with the same firmware class
+over arrays; per-robot model parameters (`model_params`: mass, tire friction, motor
+resistance) are expanded fields of the batch. Either way disturbances see the same
+`twin.disturbances.Target` attributes, with a leading robot axis in a batch. The same
+class runs in `twin sim`, the batch, `twin emulate` and the HIL shadow.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
 
 from controllers._ops import wrap_angle
 
+from .config import divides
 from .errors import ScenarioError, SimulationDiverged
-from .firmware import Firmware
 from .model import Robot
 
-
-def divides(big: float, small: float) -> int | None:
-    """big / small if it is a whole number >= 1 (to 1e-6), else None."""
-    n = big / small
-    r = round(n)
-    return r if r >= 1 and abs(n - r) < 1e-6 * max(1.0, n) else None
+#: model fields a batch may vary per robot, and what each writes
+MODEL_PARAMS = ("chassis_mass_kg", "wheel_friction", "motor_resistance_ohm")
 
 
 class Plant:
-    """One robot: its MuJoCo model and data, its firmware, its disturbances."""
+    """One robot (`n=None`) or N robots: model, data, firmware, disturbances."""
 
-    def __init__(self, robot: Robot, firmware: Firmware, *, disturbances: Sequence = (), seed: int = 0) -> None:
+    def __init__(self, robot: Robot, firmware: Any, *, disturbances: Sequence = (), seed: int = 0,
+                 n: int | None = None, model_params: dict[str, np.ndarray] | None = None,
+                 nthread: int = 1) -> None:
         self.robot = robot
-        self.model, self.data = robot.model, robot.data
+        self.model = m = robot.model
         self.firmware = firmware
-        dt = float(self.model.opt.timestep)
-        fw_rate = firmware.config.rate_hz
-        n_phys = divides(1.0 / fw_rate, dt)
-        if n_phys is None:
+        self.n = n
+        if (firmware.n is None) != (n is None) or (n is not None and firmware.n != n):
+            raise ValueError(f"the firmware is for {firmware.n} robots and the plant for {n}")
+        dt = float(m.opt.timestep)
+        period = firmware.config.period_s
+        steps = divides(period, dt)
+        if steps is None:
             raise ScenarioError(
-                f"the firmware period must be a whole number of physics steps, got {1e3 / fw_rate:g} ms "
+                f"the firmware period must be a whole number of physics steps, got {period * 1e3:g} ms "
                 f"for a {dt * 1e3:g} ms step"
             )
         self.timestep_s = dt
-        self.firmware_rate_hz = fw_rate
-        self.n_phys_per_tick = n_phys
+        self.firmware_period_s = period
+        self.firmware_rate_hz = 1.0 / period
+        self.steps_per_tick = steps
         r = robot
         self.wheel_dof = (r.left.dof, r.right.dof)
         self.wheel_qpos = (r.left.qpos, r.right.qpos)
         self.wheel_geom = (r.left.geom, r.right.geom)
         self.chassis_body = r.chassis_body
-        self.base_frictionloss = tuple(float(self.model.dof_frictionloss[d]) for d in self.wheel_dof)
-        self.base_friction = tuple(float(self.model.geom_friction[g, 0]) for g in self.wheel_geom)
-        # what disturbances change; tick() reads these every period
-        self.voltage_factor = [1.0, 1.0]
-        self.open_circuit = [False, False]
-        self.encoder_noise_std = [0.0, 0.0]
+        if n is None:
+            self.data = d = robot.data
+            self.batch = None
+            self.qpos, self.qvel, self.ctrl, self.actuator_force = d.qpos, d.qvel, d.ctrl, d.actuator_force
+            self.xfrc_applied, self.geom_xpos = d.xfrc_applied, d.geom_xpos
+            self.dof_frictionloss, self.geom_friction = m.dof_frictionloss, m.geom_friction
+        else:
+            self.data = None
+            self.batch = b = self._make_batch(n, model_params or {}, nthread)
+            self.qpos, self.qvel, self.ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
+            self.actuator_force, self.xfrc_applied = b.bind("actuator_force"), b.bind("xfrc_applied")
+            self.geom_xpos = b.bind("geom_xpos")
+            self.dof_frictionloss, self.geom_friction = b.expand("dof_frictionloss"), b.expand("geom_friction")
+        # the values disturbances restore: per wheel, a float or (N,)
+        self.base_frictionloss = tuple(self.dof_frictionloss[..., d].copy() for d in self.wheel_dof)
+        self.base_friction = tuple(self.geom_friction[..., g, 0].copy() for g in self.wheel_geom)
+        if n is None:
+            self.base_frictionloss = tuple(float(v) for v in self.base_frictionloss)
+            self.base_friction = tuple(float(v) for v in self.base_friction)
+        # what disturbances change; the tick reads these every period
+        self.voltage_factor: list[Any] = [1.0, 1.0]
+        self.open_circuit: list[Any] = [False, False]
+        self.encoder_noise_std: list[Any] = [0.0, 0.0]
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.supply_v = firmware.config.supply_voltage_v
-        self.counts_per_rad = r.encoder_cpr / (2.0 * math.pi)
+        self.counts_per_rad = firmware.config.encoder_cpr / (2.0 * math.pi)
+        if n is None:
+            self.counts_per_rad = float(self.counts_per_rad)
         self._gear_k = (float(r.gear[0] * r.motor_constant[0]), float(r.gear[1] * r.motor_constant[1]))
         self._kmot = (float(r.motor_constant[0]), float(r.motor_constant[1]))
         self._pending = sorted(disturbances, key=lambda x: x.start_s)
         self.active: list = []
-        self._warn_bad = self.data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]
+        self._warn_bad = self.data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)] if n is None else None
         #: MuJoCo warning texts of this run, filled by the handler `twin.sim` installs
         self.warnings: list[str] = []
-        self._theta = 0.0
-        self._yaw_prev = 0.0
+        self._theta: Any = 0.0
+        self._yaw_prev: Any = 0.0
         self._ql, self._qr = self.wheel_qpos
         self._dl, self._dr = self.wheel_dof
         self._al, self._ar = r.left.actuator, r.right.actuator
-        self._fw_tick = firmware.tick
-        self._step = mujoco.mj_step
+        self._q0 = r.chassis_qpos
         self._next_start_s = self._pending[0].start_s if self._pending else math.inf
         self._noisy = False
+        #: physics steps taken since reset, and the tick count
+        self.step_count = 0
+        self.ticks = 0
 
-    def reset(self, x: float, y: float, theta: float) -> None:
-        """Put the robot at a pose at rest and sample the encoders once (time 0)."""
-        self.robot.reset(x, y, theta)
+    def _make_batch(self, n: int, params: dict[str, np.ndarray], nthread: int) -> mujoco.batch.Batch:
+        import mujoco.batch
+
+        r = self.robot
+        base = r.model
+        unknown = set(params) - set(MODEL_PARAMS)
+        if unknown:
+            raise ValueError(f"unknown model parameter {sorted(unknown)[0]!r}; known: {', '.join(MODEL_PARAMS)}")
+        b = mujoco.batch.Batch(base, nsim=n, nthread=max(1, min(nthread, n)))
+        mass = params.get("chassis_mass_kg")
+        if mass is not None and not np.all(mass == base.body_mass[r.chassis_body]):
+            b.expand("body_mass")[:, r.chassis_body] = mass
+            b.set_const()  # subtree masses and the like follow the new mass
+        fr = params.get("wheel_friction")
+        if fr is not None and not np.all(fr == base.geom_friction[r.left.geom, 0]):
+            f = b.expand("geom_friction")
+            f[:, r.left.geom, 0] = fr
+            f[:, r.right.geom, 0] = fr
+        res = params.get("motor_resistance_ohm")
+        if res is not None and not np.all(res == r.motor_resistance[0]):
+            g = b.expand("actuator_gainprm")
+            g[:, r.left.actuator, 0] = res
+            g[:, r.right.actuator, 0] = res
+        return b
+
+    # -- reset and the encoders ---------------------------------------------------------
+
+    def reset(self, x: Any, y: Any, theta: Any) -> None:
+        """Put the robot(s) at a pose at rest and sample the encoders once (time 0)."""
+        if self.n is None:
+            self.robot.reset(x, y, theta)
+        else:
+            b, r, q0 = self.batch, self.robot, self._q0
+            b.reset(keyframe=np.full(self.n, r.home_key), stage=mujoco.mjtStage.mjSTAGE_NONE.value)
+            qpos = self.qpos
+            qpos[:, q0] = x
+            qpos[:, q0 + 1] = y
+            qpos[:, q0 + 3] = np.cos(np.asarray(theta) / 2)
+            qpos[:, q0 + 4] = 0.0
+            qpos[:, q0 + 5] = 0.0
+            qpos[:, q0 + 6] = np.sin(np.asarray(theta) / 2)
+            b.forward()
+            theta = np.broadcast_to(np.asarray(theta, dtype=float), (self.n,)).copy()
         self._theta = self._yaw_prev = theta
+        self.step_count = 0
+        self.ticks = 0
+        # the firmware's first sample at power-up: its counter baseline, before the first
+        # timer tick at time 0 (which then measures speed 0)
         self.firmware.tick(self.read_counts(0), self.read_counts(1), now_s=0.0)
 
-    def read_counts(self, side: int) -> int:
-        c = math.floor(self.data.qpos[self.wheel_qpos[side]] * self.counts_per_rad)
+    def read_counts(self, side: int) -> Any:
+        """The quadrature counter of one wheel now (with encoder noise, if a disturbance adds it)."""
+        if self.n is None:
+            c = math.floor(self.qpos[self.wheel_qpos[side]] * self.counts_per_rad)
+            s = self.encoder_noise_std[side]
+            return c + round(self.rng.normal(0.0, s)) if s > 0.0 else c
+        c = np.floor(self.qpos[:, self.wheel_qpos[side]] * self.counts_per_rad).astype(np.int64)
         s = self.encoder_noise_std[side]
-        return c + round(self.rng.normal(0.0, s)) if s > 0.0 else c
+        if np.any(np.asarray(s) > 0.0):
+            # every robot draws what a single run of the same seed would (one generator
+            # each, seeded alike): robot i of a noisy batch is still `twin sim`
+            c = c + np.array([round(g.normal(0.0, si)) if si > 0 else 0
+                              for g, si in zip(self._rngs, np.broadcast_to(s, (self.n,)), strict=True)])
+        return c
 
-    def tick(self, tt: float) -> None:
-        """One firmware period starting at time tt (s). Raises SimulationDiverged."""
-        self.advance(tt, 1)
+    @property
+    def _rngs(self) -> list[np.random.Generator]:
+        if not hasattr(self, "_rng_list"):
+            self._rng_list = [np.random.default_rng(self.seed) for _ in range(self.n or 1)]
+        return self._rng_list
+
+    # -- stepping -------------------------------------------------------------------------
+
+    def tick(self, tt: float | None = None) -> None:
+        """One firmware period from a tick boundary. Raises SimulationDiverged."""
+        self.advance_steps(self.steps_per_tick)
 
     def advance(self, t: float, n: int) -> None:
-        """n firmware periods from time t: disturbances, encoder sample, PIDs, physics.
+        """n firmware periods (the time t is the plant's own: kept for callers' clarity)."""
+        self.advance_steps(n * self.steps_per_tick)
 
-        The loop `twin sim` runs between control instants, 30 000 periods a 150 s run:
+    def advance_steps(self, n_steps: int) -> None:
+        """n physics steps, with a firmware tick at every multiple of `steps_per_tick`."""
+        if self.n is None:
+            self._advance_float(n_steps)
+        else:
+            self._advance_array(n_steps)
+
+    def _advance_float(self, n_steps: int) -> None:
+        """The loop `twin sim` runs between control instants, 30 000 ticks a 150 s run:
         what it reads is bound once per call, since attribute lookups and a call per
-        period would be a tenth of the Python time."""
-        d, m = self.data, self.model
-        qp, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+        tick would be a tenth of the Python time."""
+        m, d = self.model, self.data
+        qp, qvel, ctrl = self.qpos, self.qvel, self.ctrl
         ql, qr, dl, dr, al, ar = self._ql, self._qr, self._dl, self._dr, self._al, self._ar
-        cpr, fw_tick, step, nstep = self.counts_per_rad, self._fw_tick, self._step, self.n_phys_per_tick
+        cpr, fw_tick, step, spt = self.counts_per_rad, self.firmware.tick, mujoco.mj_step, self.steps_per_tick
         gl, gr = self._gear_k
         # disturbances change these lists in place, so the bound names stay current
         active, oc, vf, supply = self.active, self.open_circuit, self.voltage_factor, self.supply_v
         warn, floor = self._warn_bad, math.floor
-        dt = 1.0 / self.firmware_rate_hz
-        for j in range(n):
-            tt = t + j * dt
-            if active or tt + 1e-9 >= self._next_start_s:
-                self._disturb(tt)
-            if self._noisy:
-                cl, cr = self.read_counts(0), self.read_counts(1)
-            else:
-                # .item(): a Python float straight away, half the cost of indexing then converting
-                cl, cr = floor(qp.item(ql) * cpr), floor(qp.item(qr) * cpr)
-            duty_l, duty_r = fw_tick(cl, cr, now_s=tt)
-            # an open circuit: the back-EMF voltage, so the winding carries no current
-            ctrl[al] = gl * qvel.item(dl) if oc[0] else duty_l * supply * vf[0]
-            ctrl[ar] = gr * qvel.item(dr) if oc[1] else duty_r * supply * vf[1]
-            step(m, d, nstep=nstep)
+        period = self.firmware_period_s
+        s, end, tick = self.step_count, self.step_count + n_steps, self.ticks
+        while s < end:
+            if s == tick * spt:
+                tt = tick * period
+                if active or tt + 1e-9 >= self._next_start_s:
+                    self._disturb(tt)
+                if self._noisy:
+                    cl, cr = self.read_counts(0), self.read_counts(1)
+                else:
+                    # .item(): a Python float straight away, half the cost of indexing then converting
+                    cl, cr = floor(qp.item(ql) * cpr), floor(qp.item(qr) * cpr)
+                duty_l, duty_r = fw_tick(cl, cr, now_s=tt)
+                # an open circuit: the back-EMF voltage, so the winding carries no current
+                ctrl[al] = gl * qvel.item(dl) if oc[0] else duty_l * supply * vf[0]
+                ctrl[ar] = gr * qvel.item(dr) if oc[1] else duty_r * supply * vf[1]
+                tick += 1
+            k = min(tick * spt, end) - s
+            step(m, d, nstep=k)
+            s += k
             if warn.number > 0:
-                # MuJoCo has already reset the state; the tick's time is the news
+                self.step_count, self.ticks = s, tick
+                # MuJoCo has already reset the state; the step's time is the news
                 text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
-                raise SimulationDiverged(tt + dt, f"MuJoCo: {text}; check the timestep, gains and forces")
+                raise SimulationDiverged(s * self.timestep_s, f"MuJoCo: {text}; check the timestep, gains and forces")
+        self.step_count, self.ticks = s, tick
+
+    def _advance_array(self, n_steps: int) -> None:
+        b = self.batch
+        qvel, ctrl = self.qvel, self.ctrl
+        dl, dr, al, ar = self._dl, self._dr, self._al, self._ar
+        gl, gr = self._gear_k
+        oc, vf, supply, fw = self.open_circuit, self.voltage_factor, self.supply_v, self.firmware
+        spt, period = self.steps_per_tick, self.firmware_period_s
+        s, end = self.step_count, self.step_count + n_steps
+        while s < end:
+            if s == self.ticks * spt:
+                tt = self.ticks * period
+                if self.active or tt + 1e-9 >= self._next_start_s:
+                    self._disturb(tt)
+                duty_l, duty_r = fw.tick(self.read_counts(0), self.read_counts(1), now_s=tt)
+                ctrl[:, al] = np.where(oc[0], gl * qvel[:, dl], duty_l * supply * vf[0])
+                ctrl[:, ar] = np.where(oc[1], gr * qvel[:, dr], duty_r * supply * vf[1])
+                self.ticks += 1
+            k = min(self.ticks * spt, end) - s
+            try:
+                b.step(nstep=k)
+            except mujoco.batch.SimulationError as e:
+                raise SimulationDiverged((s + k) * self.timestep_s, f"MuJoCo: {e}") from None
+            s += k
+            self.step_count = s
 
     def _disturb(self, tt: float) -> None:
         pending, active = self._pending, self.active
@@ -147,7 +283,7 @@ class Plant:
             else:
                 dist.during(self, tt)
         self._next_start_s = pending[0].start_s if pending else math.inf
-        self._noisy = bool(self.encoder_noise_std[0] or self.encoder_noise_std[1])
+        self._noisy = bool(np.any(self.encoder_noise_std[0]) or np.any(self.encoder_noise_std[1]))
 
     def schedule(self, disturbances: Sequence) -> None:
         """Add disturbances to those pending (times on this plant's clock)."""
@@ -159,26 +295,37 @@ class Plant:
             dist.stop(self)
         self.active.clear()
 
-    # what the run reads between ticks ---------------------------------------------------
+    # -- what the run reads between ticks ---------------------------------------------------
 
-    def true_pose(self) -> tuple[float, float, float]:
+    def true_pose(self) -> tuple[Any, Any, Any]:
         """The chassis pose (x, y in m; heading in rad, continuous across turns)."""
-        q0 = self.robot.chassis_qpos
-        qp = self.data.qpos
-        qw, qx, qy, qz = qp[q0 + 3], qp[q0 + 4], qp[q0 + 5], qp[q0 + 6]
-        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        self._theta += wrap_angle(yaw - self._yaw_prev)
+        q0 = self._q0
+        if self.n is None:
+            xt, yt, _, qw, qx, qy, qz = self.qpos[q0:q0 + 7].tolist()
+            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        else:
+            qp = self.qpos
+            qw, qx, qy, qz = qp[:, q0 + 3], qp[:, q0 + 4], qp[:, q0 + 5], qp[:, q0 + 6]
+            yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+            xt, yt = qp[:, q0].copy(), qp[:, q0 + 1].copy()
+        self._theta = self._theta + wrap_angle(yaw - self._yaw_prev)
         self._yaw_prev = yaw
-        return float(qp[q0]), float(qp[q0 + 1]), self._theta
+        return xt, yt, self._theta
 
-    def wheel_speeds(self) -> tuple[float, float]:
-        d = self.data
-        return float(d.qvel[self.wheel_dof[0]]), float(d.qvel[self.wheel_dof[1]])
+    def wheel_speeds(self) -> tuple[Any, Any]:
+        q = self.qvel
+        if self.n is None:
+            return q.item(self._dl), q.item(self._dr)
+        return q[:, self._dl].copy(), q[:, self._dr].copy()
 
-    def voltages(self) -> tuple[float, float]:
-        return float(self.data.ctrl[self.robot.left.actuator]), float(self.data.ctrl[self.robot.right.actuator])
+    def voltages(self) -> tuple[Any, Any]:
+        c = self.ctrl
+        if self.n is None:
+            return c.item(self._al), c.item(self._ar)
+        return c[:, self._al].copy(), c[:, self._ar].copy()
 
-    def currents(self) -> tuple[float, float]:
-        f = self.data.actuator_force
-        return (float(f[self.robot.left.actuator]) / self._kmot[0],
-                float(f[self.robot.right.actuator]) / self._kmot[1])
+    def currents(self) -> tuple[Any, Any]:
+        f = self.actuator_force
+        if self.n is None:
+            return f.item(self._al) / self._kmot[0], f.item(self._ar) / self._kmot[1]
+        return f[:, self._al] / self._kmot[0], f[:, self._ar] / self._kmot[1]

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import SinkError
+from .errors import SinkError, require
 from .outputs import atomic_write
 
 #: figure size in inches and resolution: 1500 x 1000 pixels
@@ -26,15 +26,16 @@ DPI = 100
 
 
 def check_png_path(path: Path) -> Path:
+    require("matplotlib", "plot", "the summary figure")
     """Fail before a run, not after it, on a path the figure cannot be written to."""
     path = Path(path)
     if path.suffix.lower() != ".png":
-        raise SinkError(f"--plot: the file name must end in .png, got '{path}'")
+        raise SinkError(f"the file name must end in .png, got '{path}'", arg="plot")
     if path.is_dir():
-        raise SinkError(f"--plot: '{path}' is a folder")
+        raise SinkError(f"'{path}' is a folder", arg="plot")
     parent = path.parent if str(path.parent) else Path(".")
     if parent.exists() and not os.access(parent, os.W_OK):
-        raise SinkError(f"--plot: the folder '{parent}' is not writable")
+        raise SinkError(f"the folder '{parent}' is not writable", arg="plot")
     return path
 
 

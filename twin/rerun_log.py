@@ -48,9 +48,10 @@ import rerun_loader_mjcf
 
 from .errors import SinkError
 from .metrics import fill_truth_errors, path_error, reference_curve
+from .record import RunRecord
 
 if TYPE_CHECKING:
-    from .sim import Result, Simulation
+    from .sim import Result
 
 APPLICATION_ID = "twin"
 TIMELINE = "sim_time"
@@ -188,9 +189,9 @@ def _host_port(url: str) -> tuple[str, int]:
         parts = urlsplit(url)
         port = parts.port
     except ValueError as e:
-        raise SinkError(f"--connect: '{url}' is not a viewer address ({e})") from None
+        raise SinkError(f"'{url}' is not a viewer address ({e})", arg="connect") from None
     if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or parts.path != "/proxy":
-        raise SinkError(f"--connect: '{url}' is not a viewer address; expected rerun+http://HOST:PORT/proxy")
+        raise SinkError(f"'{url}' is not a viewer address; expected rerun+http://HOST:PORT/proxy", arg="connect")
     return parts.hostname, port if port is not None else (443 if parts.scheme == "rerun+https" else 80)
 
 
@@ -327,7 +328,7 @@ class RerunSink:
         if not targets.any:
             raise ValueError("RerunSink needs at least one target")
         if not (math.isfinite(display_rate_hz) and display_rate_hz > 0):
-            raise SinkError(f"--display-rate must be > 0 Hz, got {display_rate_hz:g}")
+            raise SinkError(f" must be > 0 Hz, got {display_rate_hz:g}", arg="display_rate_hz")
         self.targets = targets
         self.paths = paths
         self.display_rate_hz = display_rate_hz
@@ -337,7 +338,7 @@ class RerunSink:
         self._procs: list[subprocess.Popen] = []
         self.serve_url: str | None = None
         self._closed = False
-        self._sim: Simulation | None = None
+        self._sim: RunRecord | None = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(), send_properties=True)
         self.rec.set_log_time_enabled(False)
         self.rec.set_log_tick_enabled(False)
@@ -356,15 +357,15 @@ class RerunSink:
         if tg.rrd is not None:
             path = Path(tg.rrd)
             if path.suffix != ".rrd":
-                raise SinkError(f"--rrd: the file name must end in .rrd, got '{path}'")
+                raise SinkError(f"the file name must end in .rrd, got '{path}'", arg="rrd")
             if path.is_dir():
-                raise SinkError(f"--rrd: '{path}' is a folder")
+                raise SinkError(f"'{path}' is a folder", arg="rrd")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
-                raise SinkError(f"--rrd: cannot create the folder '{path.parent}': {e.strerror}") from None
+                raise SinkError(f"cannot create the folder '{path.parent}': {e.strerror}", arg="rrd") from None
             if not os.access(path.parent, os.W_OK):
-                raise SinkError(f"--rrd: the folder '{path.parent}' is not writable")
+                raise SinkError(f"the folder '{path.parent}' is not writable", arg="rrd")
             self.rrd_path = path
             self._partial = path.with_name(path.stem + ".partial.rrd")
             sinks.append(rr.FileSink(str(self._partial)))
@@ -374,15 +375,15 @@ class RerunSink:
             err = _listening(host, port)
             if err is not None:
                 reason = err.strerror or type(err).__name__
-                raise SinkError(f"--connect: no Rerun viewer is listening at {url} ({reason})")
+                raise SinkError(f"no Rerun viewer is listening at {url} ({reason})", arg="connect")
             urls.append(url)
         if tg.spawn:
             url = f"rerun+http://127.0.0.1:{tg.grpc_port}/proxy"
             if _listening("127.0.0.1", tg.grpc_port, 0.2) is not None:
                 screen = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
                 if sys.platform.startswith("linux") and not screen:
-                    raise SinkError("--spawn needs a screen and neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                                    "save with --rrd or watch in a browser with --serve")
+                    raise SinkError(" needs a screen and neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                                    "save a recording (rrd) or watch in a browser (serve) instead", arg="spawn")
                 self._procs.append(_start_rerun_process(["--port", str(tg.grpc_port)], "127.0.0.1",
                                                         tg.grpc_port, "--spawn", detach=True))
             urls.append(url)
@@ -392,8 +393,8 @@ class RerunSink:
             local = "127.0.0.1" if host in ("0.0.0.0", "::") else host
             for port, what in ((tg.grpc_port, "gRPC"), (tg.web_port, "web")):
                 if _listening(local, port, 0.2) is None:
-                    raise SinkError(f"--serve: the {what} port {port} is already in use; pick another with "
-                                    f"--{'grpc' if what == 'gRPC' else 'web'}-port")
+                    raise SinkError(f"the {what} port {port} is already in use; pick another "
+                                    f"({'grpc' if what == 'gRPC' else 'web'}_port)", arg="serve")
             self._procs.append(_start_rerun_process(
                 ["--serve-web", "--bind", host, "--port", str(tg.grpc_port), "--web-viewer-port", str(tg.web_port)],
                 local, tg.grpc_port, "--serve", detach=False))
@@ -411,13 +412,13 @@ class RerunSink:
 
     # the Sink protocol --------------------------------------------------------------
 
-    def on_start(self, sim: Simulation) -> None:
+    def on_start(self, sim: RunRecord) -> None:
         rec, p, sc = self.rec, self.paths, sim.scenario
         self._sim = sim
         self._steering_hold = sc.steering_hold
-        self._shadow = "wL_shadow" in sim.log and getattr(sim, "shadow", None) is not None
+        self._shadow = "wL_shadow" in sim.log and sim.shadow_model is not None
         #: (timeline, log column, "duration" | "timestamp"): time axes beside sim_time
-        self._timelines = tuple(getattr(sim, "timelines", ()))
+        self._timelines = tuple(sim.timelines)
         rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow))
         rec.log(p.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for group, leaf, _, name, color in self._series():
@@ -456,7 +457,7 @@ class RerunSink:
             index.append(rr.TimeColumn(name, **{kind: log[col][rows]}))
         return index
 
-    def on_step(self, sim: Simulation, k: int) -> None:
+    def on_step(self, sim: RunRecord, k: int) -> None:
         if k % self.decim == 0:
             # xpos and xquat are from the start of the last physics step: 1 ms behind the
             # logged pose, 0.1 mm at the paper's speeds, and free (no extra mj_kinematics)
@@ -467,13 +468,13 @@ class RerunSink:
             self.flush(sim)
             self._next_flush = time.perf_counter() + self.flush_interval_s
 
-    def on_finish(self, sim: Simulation, result: Result) -> None:
+    def on_finish(self, sim: RunRecord, result: Result) -> None:
         self.flush(sim)
         self.close(complete=True)
 
     # the work -----------------------------------------------------------------------
 
-    def flush(self, sim: Simulation) -> None:
+    def flush(self, sim: RunRecord) -> None:
         """Send the rows and frames logged since the last flush."""
         lo, hi = self._rows_sent, sim.rows
         if hi <= lo:
@@ -491,7 +492,7 @@ class RerunSink:
         self._log_events(sim, float(t[0]), float(t[-1]))
         self._rows_sent = hi
 
-    def _flush_frames(self, sim: Simulation) -> None:
+    def _flush_frames(self, sim: RunRecord) -> None:
         rows = np.asarray(self._frame_rows[self._frames_sent:], dtype=int)
         if len(rows) == 0:
             return
@@ -530,7 +531,7 @@ class RerunSink:
                              columns=rr.Points3D.columns(positions=sh, colors=colour(_GREEN), radii=np.full(n, 0.003)))
         self._frames_sent = len(self._frame_rows)
 
-    def _log_events(self, sim: Simulation, t_lo: float, t_hi: float) -> None:
+    def _log_events(self, sim: RunRecord, t_lo: float, t_hi: float) -> None:
         rec, p, log = self.rec, self.paths, sim.log
         eps = 1e-9
         while self._pending and self._pending[0].start_s <= t_hi + eps:
@@ -566,7 +567,7 @@ class RerunSink:
             self.rec.set_time(TIMELINE, duration=0.0)
         self.rec.log(self.paths.link_events, rr.TextLog(text, level=getattr(rr.TextLogLevel, level)))
 
-    def _log_floor(self, sim: Simulation) -> None:
+    def _log_floor(self, sim: RunRecord) -> None:
         """The 0.25 m grid as lines over the floor geom, clipped to the floor's size."""
         m = sim.model
         half = 2.0

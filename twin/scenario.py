@@ -22,6 +22,7 @@ A scenario file (every table and key optional except `trajectory.kind`):
     steering_hold = false
     pose_source = "odometry"         # or "truth"
     [firmware]                       # defaults from the model's <custom> numerics
+    kind = "dspic"                   # the paper's firmware; see twin.firmwares for others
     kp = 0.0127
     ki = 0.1573
     kd = 0.0
@@ -46,7 +47,7 @@ import copy
 import difflib
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,7 @@ from controllers.trajectories import TRAJECTORIES, Trajectory
 
 from .disturbances import DISTURBANCES, Disturbance
 from .errors import ScenarioError
+from .firmwares import FirmwareSpec, config_keys
 
 BUILTIN: dict[str, dict[str, Any]] = {
     # Paper, experiment 1: the Lissajous curve, a hand on the right wheel at 70 s.
@@ -87,7 +89,6 @@ _TOP = {"name", "duration_s", "model", "seed", "trajectory", "initial_pose", "co
 _SECTIONS = {
     "initial_pose": {"x_m", "y_m", "theta_rad"},
     "controller": {"K1", "K2", "steering_hold", "pose_source"},
-    "firmware": {"kp", "ki", "kd", "rate_hz", "watchdog_s"},
     "timing": {"physics_timestep_s", "control_rate_hz"},
 }
 
@@ -107,11 +108,7 @@ class Scenario:
     K2: float = 2.5
     steering_hold: bool = False
     pose_source: str = "odometry"
-    kp: float | None = None
-    ki: float | None = None
-    kd: float | None = None
-    firmware_rate_hz: float | None = None
-    watchdog_s: float | None = None
+    firmware: FirmwareSpec = field(default_factory=FirmwareSpec)
     physics_timestep_s: float | None = None
     control_rate_hz: float | None = None
     disturbances: tuple[Disturbance, ...] = ()
@@ -198,6 +195,36 @@ def _build_disturbance(i: int, spec: Any) -> Disturbance:
         raise ScenarioError(f"{where}: {e}") from None
 
 
+def _build_firmware(table: dict[str, Any]) -> FirmwareSpec:
+    """The [firmware] table: `kind` (default the paper's dspic) and that kind's keys,
+    each a number; what each must be (> 0, >= 0, an integer) is the kind's config class's
+    `CHECKS`, so a new firmware brings its own rules."""
+    from .firmwares import kind as firmware_kind
+
+    table = dict(table)
+    name = table.pop("kind", "dspic")
+    if not isinstance(name, str):
+        raise ScenarioError(f"'firmware.kind' must be a string, got {name!r}")
+    cls = firmware_kind(name).config
+    known = config_keys(name)
+    checks = getattr(cls, "CHECKS", {})
+    settings = []
+    for k, v in table.items():
+        if k not in known:
+            raise _unknown("firmware.", k, known | {"kind"})
+        rule = checks.get(k, "")
+        if isinstance(v, bool) and rule == "bool":
+            settings.append((k, v))
+            continue
+        x = _number(f"firmware.{k}", v, positive=rule in ("positive", "positive_int"), nonneg=rule == "nonneg")
+        if rule in ("int", "positive_int", "nonneg_int"):
+            if x != int(x):
+                raise ScenarioError(f"'firmware.{k}' must be an integer, got {v!r}")
+            x = int(x)
+        settings.append((k, x))
+    return FirmwareSpec(name, tuple(settings))
+
+
 def from_dict(raw: dict[str, Any]) -> Scenario:
     """Validate a scenario given as nested dicts (a parsed TOML file)."""
     for k in raw:
@@ -207,8 +234,9 @@ def from_dict(raw: dict[str, Any]) -> Scenario:
         for k in _table(raw, section):
             if k not in known:
                 raise _unknown(f"{section}.", k, known)
+    firmware = _build_firmware(_table(raw, "firmware"))
     kind, traj = _build_trajectory(raw.get("trajectory"))
-    pose, ctl, fw, tm = (_table(raw, s) for s in ("initial_pose", "controller", "firmware", "timing"))
+    pose, ctl, tm = (_table(raw, s) for s in ("initial_pose", "controller", "timing"))
     name = raw.get("name", kind)
     if not isinstance(name, str) or not name:
         raise ScenarioError(f"'name' must be a non-empty string, got {name!r}")
@@ -245,11 +273,7 @@ def from_dict(raw: dict[str, Any]) -> Scenario:
         K2=_number("controller.K2", ctl.get("K2", 2.5), positive=True),
         steering_hold=hold,
         pose_source=source,
-        kp=opt(fw, "firmware", "kp", nonneg=True),
-        ki=opt(fw, "firmware", "ki", nonneg=True),
-        kd=opt(fw, "firmware", "kd", nonneg=True),
-        firmware_rate_hz=opt(fw, "firmware", "rate_hz", positive=True),
-        watchdog_s=opt(fw, "firmware", "watchdog_s", positive=True),
+        firmware=firmware,
         physics_timestep_s=opt(tm, "timing", "physics_timestep_s", positive=True),
         control_rate_hz=opt(tm, "timing", "control_rate_hz", positive=True),
         disturbances=tuple(_build_disturbance(i, d) for i, d in enumerate(dist)),
@@ -279,13 +303,17 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
         lst[i][parts[2]] = _parse_value(value)
         return
     if len(parts) == 1:
-        if parts[0] not in _TOP or parts[0] in _SECTIONS or parts[0] in ("trajectory", "disturbances"):
+        if parts[0] not in _TOP or parts[0] in _SECTIONS or parts[0] in ("trajectory", "disturbances", "firmware"):
             raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
         raw[parts[0]] = _parse_value(value)
         return
-    if len(parts) != 2 or parts[0] not in set(_SECTIONS) | {"trajectory"}:
+    if len(parts) != 2 or parts[0] not in set(_SECTIONS) | {"trajectory", "firmware"}:
         raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
     section, name = parts
+    if section == "firmware":
+        table = raw.setdefault("firmware", {})
+        table[name] = _parse_value(value)  # checked against the kind by from_dict
+        return
     if section in _SECTIONS and name not in _SECTIONS[section]:
         raise ScenarioError(f"unknown --set key '{key}'{_hint(key, _settable())}")
     table = raw.setdefault(section, {})
@@ -298,7 +326,7 @@ def _settable() -> list[str]:
     keys = ["name", "duration_s", "model", "seed"]
     for s, ks in _SECTIONS.items():
         keys += [f"{s}.{k}" for k in ks]
-    return keys
+    return keys + [f"firmware.{k}" for k in sorted(config_keys("dspic") | {"kind"})]
 
 
 def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:

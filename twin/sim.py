@@ -1,64 +1,53 @@
-"""The multi-rate loop: MuJoCo physics, the firmware beside it, the tracking law above it.
+"""The multi-rate loop for one robot: MuJoCo physics, the firmware beside it, the law above it.
 
     sim = Simulation(load_scenario("hypotrochoid"))
     result = sim.run()
     result.log["X2"], result.metrics["lateral_error_final_m"]
 
-Three clocks (DESIGN.md, Timing): the physics step (MJCF `<option timestep>`), the
-firmware rate (encoder sampling and the wheel PIDs) and the control rate (the PC's law).
-Physics divides firmware divides control, checked at construction. Per control period:
-the host reads the encoder counts of the last firmware tick, dead-reckons, evaluates the
-reference and the law and sends wheel setpoints to the firmware; then, per firmware tick,
-disturbances act, the firmware samples quantized counts and writes motor voltages, and
-MuJoCo advances `nstep` physics steps.
+Three clocks (DESIGN.md, Timing), each a whole number of physics steps (the MJCF's
+`<option timestep>`): the firmware tick and the control period, checked when the run's
+configuration is resolved (`twin.config.resolve`). Per control period: the host reads
+the counts its firmware reports (`host_driver().counts`), the plant's readings make an
+`Observation`, `twin.step.control_step` dead-reckons, runs the law and returns the
+period's `Record`, and the setpoints go to the firmware through its driver; then the
+plant advances to the next control instant (firmware ticks, disturbances, physics).
 
-Sinks (`on_start(sim)`, `on_step(sim, k)`, `on_finish(sim, result)`) see the log as it
-fills; Rerun logging and the HIL mirror plug in there without touching the loop. The log
-is preallocated, one row per control period, columns named in `COLUMNS`.
+Sinks (`on_start(run)`, `on_step(run, k)`, `on_finish(run, result)`) see the
+`twin.record.RunRecord` as it fills; Rerun logging plugs in there without touching the
+loop. Without sinks, rows go into the table in blocks.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import mujoco
-import numpy as np
 
-from controllers._ops import wrap_angle
-from controllers.lyapunov import LyapunovParams
-from controllers.tracking import TrackingParams, TrackingState, tracking_step
-
-from .errors import ScenarioError
-from .firmware import Firmware, FirmwareConfig
+from .config import RunConfig, resolve
+from .firmwares import make_firmware
 from .metrics import compute_metrics
 from .model import Robot, load_robot
-from .plant import Plant, divides
+from .plant import Plant
+from .record import COLUMNS, RunRecord
 from .scenario import Scenario
+from .step import ControlState, Observation, References, control_step
 
-#: the timeseries, one row per control period (units in docs: README "Outputs")
-COLUMNS = (
-    "t", "x_ref", "y_ref", "theta_ref", "x", "y", "theta", "x_odom", "y_odom", "theta_odom",
-    "X1", "X2", "X3", "rho", "path_error", "X1_ctrl", "X2_ctrl", "X3_ctrl", "V", "Vdot",
-    "v1_raw", "omega1_raw", "v1", "omega1", "held", "wheel_scale",
-    "wL_cmd", "wR_cmd", "wL_meas", "wR_meas", "wL_true", "wR_true",
-    "duty_L", "duty_R", "volt_L", "volt_R", "current_L", "current_R",
-)
+__all__ = ["COLUMNS", "Result", "Simulation", "Sink"]
 
 
 class Sink(Protocol):
-    def on_start(self, sim: Simulation) -> None: ...
-    def on_step(self, sim: Simulation, k: int) -> None: ...
-    def on_finish(self, sim: Simulation, result: Result) -> None: ...
+    def on_start(self, run: RunRecord) -> None: ...
+    def on_step(self, run: RunRecord, k: int) -> None: ...
+    def on_finish(self, run: RunRecord, result: Result) -> None: ...
 
 
 @dataclass
 class Result:
     scenario: Scenario
-    log: dict[str, np.ndarray]
+    log: dict[str, Any]
     metrics: dict[str, Any]
     wall_time_s: float
 
@@ -70,49 +59,22 @@ class Simulation:
         self.scenario = sc = scenario
         self.robot = robot if robot is not None else load_robot(sc.model, timestep_s=sc.physics_timestep_s)
         self.model, self.data = self.robot.model, self.robot.data
-        num = self.robot.numerics
-        dt = float(self.model.opt.timestep)
-        fw_rate = sc.firmware_rate_hz or num["firmware_rate_hz"]
-        ctl_rate = sc.control_rate_hz or num["control_rate_hz"]
-        self.supply_v = num["supply_voltage_v"]
-        cfg = FirmwareConfig(
-            encoder_cpr=self.robot.encoder_cpr,
-            rate_hz=fw_rate,
-            supply_voltage_v=self.supply_v,
-            watchdog_s=sc.watchdog_s or num["watchdog_s"],
-            **{k: v for k, v in (("kp", sc.kp), ("ki", sc.ki), ("kd", sc.kd)) if v is not None},
-        )
-        self.firmware = Firmware(cfg)
+        self.config: RunConfig = resolve(sc, self.robot)
+        cfg = self.config
+        self.firmware = make_firmware(cfg.firmware)
         self.plant = Plant(self.robot, self.firmware, disturbances=sc.disturbances, seed=sc.seed)
-        n_fw = divides(fw_rate, ctl_rate)
-        if n_fw is None:
-            raise ScenarioError(
-                f"the control period must be a whole number of firmware periods, got {1e3 / ctl_rate:g} ms "
-                f"for a {1e3 / fw_rate:g} ms firmware period"
-            )
-        self.timestep_s = dt
-        self.firmware_rate_hz = fw_rate
-        self.control_rate_hz = ctl_rate
-        self.n_phys_per_tick = self.plant.n_phys_per_tick
-        self.n_ticks_per_control = n_fw
-        self.n_control = round(sc.duration_s * ctl_rate)
-        self.tracking = tracking_params(self.robot, sc)
+        self.n_control = cfg.n_control
         self.sinks = list(sinks)
-        pl = self.plant
-        # the disturbance state lives on the plant; these are the same objects
-        self.wheel_dof, self.wheel_geom, self.chassis_body = pl.wheel_dof, pl.wheel_geom, pl.chassis_body
-        self.base_frictionloss, self.base_friction = pl.base_frictionloss, pl.base_friction
-        self.voltage_factor, self.open_circuit = pl.voltage_factor, pl.open_circuit
-        self.encoder_noise_std = pl.encoder_noise_std
-        n = self.n_control + 1
-        # one row per control period; the log's columns are views into it, so a row is
-        # written with one assignment
-        self.table = np.full((n, len(COLUMNS)), np.nan)
-        self.log = {c: self.table[:, i] for i, c in enumerate(COLUMNS)}
-        self.rows = 0
+        self.record = RunRecord.empty(
+            sc, self.n_control + 1, timestep_s=cfg.timestep_s, firmware_rate_hz=cfg.firmware_rate_hz,
+            control_rate_hz=cfg.control_rate_hz, gains=cfg.gains(), limits=cfg.limits,
+            firmware_kind=cfg.firmware.kind, model=self.model, data=self.data, source="sim")
+        self.log = self.record.log
         self._ran = False
 
-    # -- the loop ------------------------------------------------------------------
+    @property
+    def rows(self) -> int:
+        return self.record.rows
 
     def run(self, progress: Callable[[float], None] | None = None) -> Result:
         """Run the scenario to its end. Raises SimulationDiverged with the time."""
@@ -130,98 +92,55 @@ class Simulation:
             mujoco.set_mju_user_warning(previous_handler)
 
     def _run(self, progress: Callable[[float], None] | None, warnings: list[str]) -> Result:
-        sc, fw, pl = self.scenario, self.firmware, self.plant
+        sc, cfg, pl, fw, run = self.scenario, self.config, self.plant, self.firmware, self.record
         wall0 = time.perf_counter()
         pl.warnings = warnings
         pl.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        rad_per_count = 2.0 * math.pi / self.robot.encoder_cpr
-        traj = sc.trajectory
-        tp = self.tracking
-        truth = sc.pose_source == "truth"
-        n_ticks = self.n_ticks_per_control
-        advance = pl.advance
-        # the per-period reads, inlined: the loop runs 15 000 times a 150 s run
-        d = self.data
-        qpos, qvel, ctrl, force = d.qpos, d.qvel, d.ctrl, d.actuator_force
-        dl, dr = pl.wheel_dof
-        al, ar = self.robot.left.actuator, self.robot.right.actuator
-        kl, kr = float(self.robot.motor_constant[0]), float(self.robot.motor_constant[1])
-        q0 = self.robot.chassis_qpos
-        theta_true = yaw_prev = sc.theta0_rad
-        state = TrackingState(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        counts_prev = fw.counts
+        host = fw.host_driver()
+        host_counts, send = host.counts, host.send
+        params = cfg.control_params()
+        state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad, counts=host_counts(pl))
+        refs = References(sc.trajectory, cfg.control_rate_hz)
         for s in self.sinks:
-            s.on_start(self)
-        table = self.table
+            s.on_start(run)
+        table, sinks = run.table, self.sinks
         # with no sink reading the table live, rows go in blocks: one numpy conversion of
         # many tuples costs half of converting each row alone
-        block: list[tuple] | None = [] if not self.sinks else None
+        block: list[tuple] | None = [] if not sinks else None
         block_start = 0
-        sinks = self.sinks
-        rate = self.control_rate_hz
-        n_control = self.n_control
+        rate, n_control, spc = cfg.control_rate_hz, self.n_control, cfg.steps_per_control
         measured, duty = fw.measured_rad_s, fw.duty
-        command = fw.command
-        sample = traj.sample
-        t = 0.0
+        pose, wheels, volts, amps, advance = pl.true_pose, pl.wheel_speeds, pl.voltages, pl.currents, pl.advance_steps
         for k in range(n_control + 1):
             t = k / rate
-            # -- the host: counts since last period -> odometry -> law -> setpoints
-            cl, cr = fw.counts
-            dlr = (cl - counts_prev[0]) * rad_per_count
-            drr = (cr - counts_prev[1]) * rad_per_count
-            counts_prev = (cl, cr)
-            xt, yt, _, qw, qx, qy, qz = qpos[q0:q0 + 7].tolist()
-            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            theta_true += wrap_angle(yaw - yaw_prev)
-            yaw_prev = yaw
-            ref = sample(t, unwrap=False)
-            sp, state = tracking_step(ref, dlr, drr, state, tp, pose_override=(xt, yt, theta_true) if truth else None)
-            wl, wr = sp.w_left, sp.w_right
-            command(wl, wr, now_s=t)
-            law = sp.law
-            # -- record this instant
-            row = (
-                t, ref.x, ref.y, ref.theta, xt, yt, theta_true, state.x, state.y, state.theta,
-                math.nan, math.nan, math.nan, math.nan, math.nan, law.X1, law.X2, law.X3, law.V, law.Vdot,
-                law.v1_raw, law.omega1_raw, law.v1, law.omega1, float(law.held), sp.wheel_scale,
-                wl, wr, measured[0], measured[1],
-                qvel.item(dl), qvel.item(dr), duty[0], duty[1], ctrl.item(al), ctrl.item(ar),
-                force.item(al) / kl, force.item(ar) / kr,
-            )
+            cl, cr = host_counts(pl)
+            xt, yt, tht = pose()
+            wlt, wrt = wheels()
+            vl, vr = volts()
+            il, ir = amps()
+            obs = Observation(xt, yt, tht, measured[0], measured[1], wlt, wrt, duty[0], duty[1], vl, vr, il, ir)
+            rec, state = control_step(t, refs.at(k), cl, cr, obs, state, params)
+            send(rec.wL_cmd, rec.wR_cmd, now_s=t)
             if block is None:
-                table[k] = row
-                self.rows = k + 1
+                table[k] = rec
+                run.rows = k + 1
                 for s in sinks:
-                    s.on_step(self, k)
+                    s.on_step(run, k)
             else:
-                block.append(row)
+                block.append(rec)
                 if len(block) == 256 or k == n_control:
                     table[block_start:k + 1] = block
                     block.clear()
                     block_start = k + 1
-                    self.rows = k + 1
+                    run.rows = k + 1
             if progress is not None and k % 100 == 0:
                 progress(t / sc.duration_s)
             if k == n_control:
                 break
-            # -- the robot: firmware ticks and physics until the next control instant
-            advance(t, n_ticks)
+            advance(spc)
         pl.stop_disturbances()
-        metrics = compute_metrics(self, wall_time_s=time.perf_counter() - wall0)
-        result = Result(sc, self.log, metrics, metrics["wall_time_s"])
+        metrics = compute_metrics(run, wall_time_s=time.perf_counter() - wall0)
+        result = Result(sc, run.log, metrics, metrics["wall_time_s"])
         for s in self.sinks:
-            s.on_finish(self, result)
+            s.on_finish(run, result)
         return result
-
-
-def tracking_params(robot: Robot, sc: Scenario) -> TrackingParams:
-    """The PC side's parameters for a robot and a scenario (shared by sim and HIL)."""
-    num = robot.numerics
-    try:
-        law = LyapunovParams(K1=sc.K1, K2=sc.K2, v1_max_m_s=num["v1_max_m_s"],
-                             omega1_max_rad_s=num["omega1_max_rad_s"], steering_hold=sc.steering_hold)
-    except ValueError as e:
-        raise ScenarioError(str(e)) from None
-    return TrackingParams(wheel_radius_m=robot.wheel_radius_m, track_m=robot.track_m,
-                          wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"], law=law)

@@ -1,0 +1,138 @@
+"""Firmware plug-ins: what the robot's microcontroller runs, beside the physics.
+
+    fw = make_firmware(FirmwareSpec("dspic"), encoder_cpr=6400, supply_voltage_v=12.0)
+    duty_l, duty_r = fw.tick(counts_l, counts_r, now_s=t)   # one timer interrupt
+    host = fw.host_driver()                                 # how a host in the same process talks to it
+    host.send(w_left_rad_s, w_right_rad_s, now_s=t)
+
+The interface (ros2_control's `read()`/`write()` split, seen from the robot's side):
+- configuration: `config.period_s` (the timer interrupt, a whole number of physics
+  steps), `config.supply_voltage_v`, `config.encoder_cpr`; `gains()` for the record;
+- reads from the plant, each tick: the two quadrature counters (integers);
+- writes to the plant, each tick: a duty per wheel in [-1, 1], the fraction of the
+  supply the H-bridge applies (the plant multiplies, and applies motor faults);
+- state, readable between ticks: `counts`, `measured_rad_s`, `duty`, `saturated`
+  (two-element lists), `armed`, `watchdog_tripped`; never wire bits: an emulator maps
+  the state to its own protocol's status;
+- `host_driver()`: the host side of its dialect, in process (what `twin sim` and the
+  batch call each control period): `counts(plant)` (what the host would receive: the
+  paper's firmware reports the last tick's sample, ROSArduinoBridge reads the counters
+  when asked) and `send(w_left, w_right, now_s=)` (rad/s, converted to the firmware's
+  own command units there).
+Every implementation takes `n=None` (one robot, Python floats: the fast path of
+`twin sim`) or `n=N` (numpy arrays of N robots, the batch), with the same arithmetic.
+
+Kinds: `dspic` (the paper's: a float PI at 200 Hz, our binary protocol; `twin.firmwares.dspic`)
+and whatever registers itself in `FIRMWARES`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any, Protocol
+
+from ..errors import ScenarioError
+from . import dspic
+
+
+class HostDriver(Protocol):
+    def counts(self, plant: Any) -> tuple[Any, Any]: ...
+    def send(self, w_left: Any, w_right: Any, *, now_s: float) -> None: ...
+
+
+class FirmwareModel(Protocol):
+    kind: str
+    n: int | None
+    config: Any
+    counts: list
+    measured_rad_s: list
+    duty: list
+    saturated: list
+    armed: Any
+    watchdog_tripped: Any
+
+    def reset(self) -> None: ...
+    def tick(self, counts_left: Any, counts_right: Any, *, now_s: float) -> tuple[Any, Any]: ...
+    def host_driver(self) -> HostDriver: ...
+    def gains(self) -> dict[str, float]: ...
+
+
+@dataclass(frozen=True)
+class Kind:
+    """A firmware kind: its config class (a frozen dataclass whose fields are the
+    scenario's `[firmware]` keys) and the class that runs it."""
+
+    config: type
+    firmware: Callable[..., FirmwareModel]
+    #: config fields that come from the model (MJCF numerics) unless the scenario sets them
+    from_model: tuple[str, ...] = ()
+
+
+FIRMWARES: dict[str, Kind] = {
+    "dspic": Kind(dspic.DsPicConfig, dspic.DsPicFirmware,
+                  from_model=("encoder_cpr", "rate_hz", "supply_voltage_v", "watchdog_s")),
+}
+
+
+def register(name: str, kind: Kind) -> None:
+    """Add a firmware kind (a plug-in module calls this when imported)."""
+    FIRMWARES[name] = kind
+
+
+def _load_plugins() -> None:
+    # kinds that live in their own modules register on import; a missing optional one
+    # (the C core without a compiler) simply is not listed
+    import importlib
+
+    for mod in ("twin.firmwares.ros_arduino_bridge",):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name != mod:
+                raise
+
+
+def kind(name: str) -> Kind:
+    if name not in FIRMWARES:
+        _load_plugins()
+    if name not in FIRMWARES:
+        hint = difflib.get_close_matches(name, FIRMWARES, n=1)
+        raise ScenarioError(f"unknown firmware kind '{name}'" + (f" (did you mean '{hint[0]}'?)" if hint else "")
+                            + f"; known: {', '.join(FIRMWARES)}")
+    return FIRMWARES[name]
+
+
+def config_keys(name: str) -> set[str]:
+    return {f.name for f in fields(kind(name).config)}
+
+
+@dataclass(frozen=True)
+class FirmwareSpec:
+    """What a scenario says of its firmware: the kind and the keys it sets."""
+
+    kind: str = "dspic"
+    settings: tuple[tuple[str, Any], ...] = field(default=())
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return dict(self.settings).get(key, default)
+
+
+def resolve_config(spec: FirmwareSpec, model_numerics: dict[str, float]) -> Any:
+    """The firmware's frozen config: the scenario's keys, then the model's numerics for
+    the keys the kind takes from the model, then the config class's own defaults (the
+    one place each software default is written)."""
+    k = kind(spec.kind)
+    values = {name: model_numerics[name] for name in k.from_model if name in model_numerics}
+    if "encoder_cpr" in values:
+        values["encoder_cpr"] = int(values["encoder_cpr"])
+    values.update(spec.settings)
+    try:
+        return k.config(**values)
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"firmware: {e}") from None
+
+
+def make_firmware(config: Any, *, n: int | None = None) -> FirmwareModel:
+    return FIRMWARES[config.kind].firmware(config, n=n)

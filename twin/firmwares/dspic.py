@@ -1,0 +1,227 @@
+"""The paper's firmware: what the dsPIC runs in its timer interrupt, for one robot or N.
+
+    fw = DsPicFirmware(DsPicConfig(encoder_cpr=6400, rate_hz=200, supply_voltage_v=12))
+    fw.command(w_left, w_right, now_s=t)          # a setpoint arrives (rad/s)
+    duty_l, duty_r = fw.tick(counts_l, counts_r, now_s=t)   # each firmware period
+
+Inputs: encoder counts (integers, the quadrature counter registers) each tick, and wheel
+speed setpoints whenever the host sends them. Outputs: duty per wheel in [-1, 1]; the
+motor voltage is duty times the supply. State lives in the object (this is the
+embedded side, with registers), and is readable: `measured_rad_s`, `duty`, `armed`,
+`watchdog_tripped`, `saturated`. With `n=None` every value is a Python float or bool
+(the fast path `twin sim` runs 30 000 times a 150 s run); with `n=N` each is a numpy
+array of N robots, computed by the same expressions (`controllers.pid.pid_step` takes
+both), so robot i of a batch equals a single run to the last bit.
+
+Behaviour, as the firmware would have it:
+- measured speed = (count difference) / cpr * 2 pi * rate: the only view of the wheels;
+- two PIDs (`controllers.pid`), one per wheel, on setpoint minus measured speed;
+- a watchdog: no valid setpoint for `watchdog_s` brakes both wheels (duty 0, which on an
+  H-bridge in brake mode shorts the motor) and disarms; it stays disarmed (latched)
+  until the host arms it again with a command;
+- the gains can change at run time (`set_gains`), the paper's reason to keep the
+  firmware fixed and tune from the PC.
+The same object runs in `twin sim`, the batch, behind a serial port in the HIL
+emulator, and as the HIL shadow's firmware. It imports no MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar
+
+import numpy as np
+
+from controllers.pid import PIDParams, PIDState, pid_step
+
+
+@dataclass(frozen=True)
+class DsPicConfig:
+    """Defaults: the paper's Table 1 gains; the rest come from the model's numerics
+    (encoder_cpr, rate_hz, supply_voltage_v, watchdog_s), see `twin.firmwares`."""
+
+    kind: ClassVar[str] = "dspic"
+    #: what a scenario's value must be (twin.scenario checks, naming the key)
+    CHECKS: ClassVar[dict[str, str]] = {"encoder_cpr": "positive_int", "rate_hz": "positive",
+                                        "supply_voltage_v": "positive", "watchdog_s": "positive",
+                                        "kp": "nonneg", "ki": "nonneg", "kd": "nonneg"}
+    encoder_cpr: int = 6400
+    rate_hz: float = 200.0
+    supply_voltage_v: float = 12.0
+    watchdog_s: float = 0.2
+    kp: float = 0.0127
+    ki: float = 0.1573
+    kd: float = 0.0
+
+    def __post_init__(self) -> None:
+        if np.any(np.asarray(self.encoder_cpr) <= 0):
+            raise ValueError(f"encoder_cpr must be > 0, got {self.encoder_cpr}")
+        for name in ("rate_hz", "supply_voltage_v", "watchdog_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"firmware {name} must be > 0, got {getattr(self, name)}")
+        for name in ("kp", "ki", "kd"):
+            if np.any(np.asarray(getattr(self, name)) < 0):
+                raise ValueError(f"firmware {name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def pid(self) -> PIDParams:
+        return PIDParams(kp=self.kp, ki=self.ki, kd=self.kd, dt_s=1.0 / self.rate_hz)
+
+
+class _Driver:
+    """The host in the same process: it reads the counts the last tick sampled (what a
+    TELEMETRY frame carries) and sends rad/s setpoints, as COMMAND does."""
+
+    def __init__(self, fw: DsPicFirmware) -> None:
+        self.fw = fw
+        self.send = fw.command
+
+    def counts(self, plant: Any) -> tuple[Any, Any]:
+        c = self.fw.counts
+        return c[0], c[1]
+
+
+class DsPicFirmware:
+    """Two wheel-speed PIDs, encoder speed estimation and a latched watchdog."""
+
+    kind: ClassVar[str] = "dspic"
+
+    def __init__(self, config: DsPicConfig, *, n: int | None = None) -> None:
+        self.config = config
+        self.n = n
+        self._pid = config.pid
+        self._watchdog_s = config.watchdog_s
+        self._rad_per_count_tick = 2.0 * math.pi / np.asarray(config.encoder_cpr) * config.rate_hz
+        if n is None:
+            self._rad_per_count_tick = float(self._rad_per_count_tick)
+        self.tick = self._tick_float if n is None else self._tick_array
+        self.reset()
+
+    def _zeros(self) -> Any:
+        return 0.0 if self.n is None else np.zeros(self.n)
+
+    def _flags(self) -> Any:
+        return False if self.n is None else np.zeros(self.n, dtype=bool)
+
+    def reset(self) -> None:
+        z = self._zeros
+        self.setpoint_rad_s = [z(), z()]
+        self.measured_rad_s = [z(), z()]
+        self.duty = [z(), z()]
+        self.counts = [0, 0] if self.n is None else [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
+        self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
+        self._prev_counts: list | None = None
+        self._last_command_s: float | None = None
+        self.armed = self._flags()
+        self.watchdog_tripped = self._flags()
+        self.saturated = [self._flags(), self._flags()]
+        self.ticks = 0
+
+    def gains(self) -> dict[str, float]:
+        c = self.config
+        return {"kp": c.kp, "ki": c.ki, "kd": c.kd}
+
+    def host_driver(self) -> _Driver:
+        return _Driver(self)
+
+    def set_gains(self, kp: float, ki: float, kd: float) -> None:
+        """New PID gains from the host; the integrators carry over (bumpless enough at
+        the paper's gains, where the integral term dominates)."""
+        self.config = replace(self.config, kp=kp, ki=ki, kd=kd)
+        self._pid = self.config.pid
+
+    def command(self, w_left: Any, w_right: Any, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
+        """A valid setpoint from the host: feeds the watchdog. `arm` arms a disarmed
+        robot (and clears a watchdog trip); without it a disarmed robot stays disarmed,
+        which is the latch. `enable=False` stops and disarms."""
+        self.setpoint_rad_s[0] = w_left
+        self.setpoint_rad_s[1] = w_right
+        self._last_command_s = now_s
+        if not enable:
+            self._disarm(True)
+        elif arm:
+            newly = ~self.armed if self.n is not None else not self.armed
+            if np.any(newly):
+                self.armed = True if self.n is None else np.ones(self.n, dtype=bool)
+                self.watchdog_tripped = self._flags() if self.n is None else self.watchdog_tripped & ~newly
+                self._reset_pid(newly)
+
+    def _reset_pid(self, which: Any) -> None:
+        if self.n is None:
+            z = self._zeros
+            self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
+        else:
+            self._state = [PIDState(*(np.where(which, 0.0, v) for v in st)) for st in self._state]
+
+    def _disarm(self, which: Any) -> None:
+        if self.n is None:
+            self.armed = False
+            self.duty[0] = self.duty[1] = 0.0
+        else:
+            self.armed = self.armed & ~np.asarray(which)
+            # in place: callers bind the list once
+            self.duty[0], self.duty[1] = (np.where(which, 0.0, d) for d in self.duty)
+        self._reset_pid(which)
+
+    def _sample(self, counts_left: Any, counts_right: Any) -> None:
+        self.ticks += 1
+        self.counts[0] = counts_left
+        self.counts[1] = counts_right
+        prev = self._prev_counts
+        if prev is None:
+            self._prev_counts = [counts_left, counts_right]
+        else:
+            k = self._rad_per_count_tick
+            meas = self.measured_rad_s
+            meas[0] = (counts_left - prev[0]) * k
+            meas[1] = (counts_right - prev[1]) * k
+            prev[0] = counts_left
+            prev[1] = counts_right
+
+    def _tick_float(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
+        """One timer interrupt: sample encoders, run the PIDs, return the duties."""
+        self._sample(counts_left, counts_right)
+        if self.armed and (self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s):
+            self.watchdog_tripped = True
+            self._disarm(True)
+        if not self.armed:
+            return 0.0, 0.0
+        p, st, sp, meas = self._pid, self._state, self.setpoint_rad_s, self.measured_rad_s
+        ul, st[0] = pid_step(sp[0] - meas[0], st[0], p)
+        ur, st[1] = pid_step(sp[1] - meas[1], st[1], p)
+        duty, sat = self.duty, self.saturated
+        duty[0], duty[1] = ul, ur
+        sat[0] = ul >= p.u_max or ul <= p.u_min
+        sat[1] = ur >= p.u_max or ur <= p.u_min
+        return ul, ur
+
+    def _tick_array(self, counts_left: np.ndarray, counts_right: np.ndarray, *,
+                    now_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """`_tick_float` for N robots: the robots that are not armed keep their PID state
+        and get duty 0, as the single firmware returns early for them."""
+        self._sample(counts_left, counts_right)
+        if self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s:
+            trip = self.armed.copy()
+            if trip.any():
+                self.watchdog_tripped = self.watchdog_tripped | trip
+                self._disarm(trip)
+        armed = self.armed
+        if not armed.any():
+            return self.duty[0], self.duty[1]
+        p, sp, meas = self._pid, self.setpoint_rad_s, self.measured_rad_s
+        for i in (0, 1):
+            u, new = pid_step(sp[i] - meas[i], self._state[i], p)
+            self._state[i] = PIDState(*(np.where(armed, a, b) for a, b in zip(new, self._state[i], strict=True)))
+            self.duty[i] = np.where(armed, u, 0.0)
+            self.saturated[i] = np.where(armed, (u >= p.u_max) | (u <= p.u_min), self.saturated[i])
+        return self.duty[0], self.duty[1]
+
+    @property
+    def last_command_s(self) -> float | None:
+        """When the last valid setpoint arrived (s), or None: what the watchdog counts from."""
+        return self._last_command_s
