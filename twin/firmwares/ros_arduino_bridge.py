@@ -282,6 +282,7 @@ class RosArduinoBridge:
         self.parser = Parser(c.arg_buffer_bytes)
         self.undefined: list[str] = []  # what a board would do undefined things on, newest last
         self._raw = [0, 0]
+        self.booting_until_s: float | None = None
         self.reset(now_s=0.0)
 
     # the plug-in interface --------------------------------------------------------
@@ -315,6 +316,17 @@ class RosArduinoBridge:
         self.parser.reset()
         self.pid = reset_pid(self.pid, self._encoders())
 
+    def reboot(self, *, now_s: float, boot_s: float) -> None:
+        """A DTR reset: the motors stop, the bootloader swallows what arrives for `boot_s`,
+        then the sketch starts afresh (millis() from 0, counters 0, default gains)."""
+        self._set_motor_speeds(0, 0)
+        self.moving = False
+        self.booting_until_s = now_s + boot_s
+
+    @property
+    def booting(self) -> bool:
+        return self.booting_until_s is not None
+
     @property
     def armed(self) -> bool:
         return self.moving
@@ -326,6 +338,11 @@ class RosArduinoBridge:
         """One pass of `loop()` after its serial input: the PID if its time has come, then
         the auto-stop. Counts are the plant's absolute ones; returns the duties."""
         self._raw[0], self._raw[1] = counts_left, counts_right
+        if self.booting_until_s is not None:
+            if now_s + 1e-9 < self.booting_until_s:
+                return 0.0, 0.0  # the bootloader has the pins as inputs: the bridge is off
+            self.booting_until_s = None
+            self.reset(now_s=now_s)
         enc = self._encoders()
         self.counts[0], self.counts[1] = int(enc[0]), int(enc[1])
         c = self.config
@@ -372,6 +389,8 @@ class RosArduinoBridge:
 
     def feed(self, data: bytes, *, now_s: float) -> bytes:
         """Received bytes, in order; the replies of every command completed by a CR."""
+        if self.booting_until_s is not None:
+            return b""  # the bootloader's, not the sketch's
         out = bytearray()
         for byte in data:
             done = self.parser.feed(byte)

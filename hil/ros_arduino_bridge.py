@@ -1,0 +1,496 @@
+"""ROSArduinoBridge's text protocol both ways: the twin behind a pty, and the host's client.
+
+    emu = RabEmulator(load_scenario("line"), RabEmulatorOptions(encoder_cpr=3436))
+    print("PORT", emu.port.path); emu.run()              # until stop(), SIGTERM or duration_s
+
+    with RabClient.open("/dev/ttyACM0") as board:        # or the emulator's pty
+        board.connect(timeout_s=5.0)                      # polls `b`, then probes `e`
+        board.set_pid(20, 12, 0, 50)
+        left, right = board.read_encoders()
+        board.set_speeds_ticks(*SpeedToTicks(3436)(w_left, w_right))
+
+The emulator is `twin.plant.Plant` with `twin.firmwares.ros_arduino_bridge.RosArduinoBridge`
+(the same objects `twin sim` can run), polled every firmware period (1 ms, the firmware's
+millis()) against the wall clock. The wire is paced at the baud rate both ways: each
+byte received becomes the firmware's one 10-bit character time after the previous one
+(or after it was written, whichever is later), and each reply byte leaves one character
+time after the one before, so `e` and its reply take what a UART takes (16 bytes at
+57600 baud: 2.8 ms). `reset_on_open` models the Arduino's DTR reset: with the emulator's
+own pty, a client opening the port reboots the board, whose bootloader swallows what
+arrives for `boot_s` before the sketch answers. Console lines go to stderr.
+
+The client is a transaction per command, as diffdrive_arduino does it (flush, write,
+read to `\\n`), with three failures told apart: no reply within the timeout
+(`ReplyTimeout`, a `LinkFailure`: treat it as a lost link), `Invalid Command` (the board
+was built without USE_BASE, or without the command), and a reply that does not parse.
+The link has no CRC, no sequence numbers and no robot clock: docs/ros_arduino_bridge.md
+says what that costs.
+
+`TickLoop` is the host's control period for this dialect (counts -> odometry ->
+`tracking_step` -> ticks per frame); `simulate` runs it against the firmware model in
+the same process, to measure what the dialect costs in tracking without a wire.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import json
+import math
+import os
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import serial
+
+from controllers.tracking import TrackingState, tracking_step
+from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig, SpeedToTicks
+from twin.model import load_robot
+from twin.plant import Plant
+from twin.scenario import Scenario, load_scenario
+from twin.sim import tracking_params
+
+from .emulator import PortGone, RawPort
+from .host import HilInputError, LinkFailure
+
+# the emulator ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RabEmulatorOptions:
+    """encoder_cpr: None for the model's. reset_on_open: a client opening the port reboots
+    the board (own pty only: a device path cannot see the other end open). boot_s: the
+    bootloader's time before the sketch runs (Uno/optiboot and Mega boards: 1.5-2 s)."""
+
+    speed: float = 1.0
+    duration_s: float | None = None
+    encoder_cpr: int | None = None
+    baud: int = 57600
+    use_base: bool = True
+    raw_pwm_command: bool = True
+    reset_on_open: bool = False
+    boot_s: float = 1.6
+    seed: int = 0
+
+
+class RabEmulator:
+    """The twin speaking ROSArduinoBridge on a pty (or a device path, e.g. a socat end)."""
+
+    def __init__(self, scenario: Scenario, options: RabEmulatorOptions | None = None, *,
+                 port_path: str | None = None) -> None:
+        self.options = opt = options or RabEmulatorOptions()
+        if not (math.isfinite(opt.speed) and opt.speed > 0):
+            raise ValueError(f"speed must be > 0, got {opt.speed:g}")
+        if opt.reset_on_open and port_path is not None:
+            raise ValueError("reset_on_open needs the emulator's own pty: a device path cannot see the other end open")
+        self.scenario = sc = scenario
+        self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
+        num = self.robot.numerics
+        self.cpr_source = "set" if opt.encoder_cpr else "the model's"
+        self.config = RosArduinoBridgeConfig(
+            encoder_cpr=int(opt.encoder_cpr or self.robot.encoder_cpr), baud=opt.baud,
+            battery_voltage_v=num["supply_voltage_v"], use_base=opt.use_base, raw_pwm_command=opt.raw_pwm_command)
+        self.firmware = RosArduinoBridge(self.config)
+        self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
+        # the plant counts at the model's resolution; a board with another encoder counts at its own
+        self.plant.counts_per_rad = self.config.encoder_cpr / (2.0 * math.pi)
+        self.plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+        self.port = RawPort(port_path)
+        self._client_open = True
+        self._gone = False
+        if opt.reset_on_open:
+            os.close(self.port._slave)  # unheld, the master reads EIO until a client opens the slave
+            self.port._slave = None
+            self._client_open = False
+        self.byte_s = self.config.byte_time_s / opt.speed
+        self._rx: collections.deque[tuple[float, int]] = collections.deque()
+        self._rx_free = 0.0
+        self._tx = bytearray()
+        self._tx_due = 0.0  # when the first byte of _tx has left
+        self.t = 0.0
+        self._stop = False
+        self.stats = {"bytes_in": 0, "bytes_out": 0, "commands": 0, "invalid": 0, "reboots": 0}
+        self._was_moving = False
+        self._overflows = 0
+        self._undefined = 0
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def banner(self) -> str:
+        c = self.config
+        build = "USE_BASE" if c.use_base else "without USE_BASE"
+        return (f"emulator: ROSArduinoBridge ({build}{', o' if c.raw_pwm_command else ''}) at {c.baud} baud, "
+                f"encoder {c.encoder_cpr} counts/rev ({self.cpr_source}), PID {c.kp}:{c.kd}:{c.ki}:{c.ko} every "
+                f"{c.pid_interval_ms} ms, auto-stop {c.auto_stop_interval_ms} ms, {c.motor_driver} bridge "
+                f"({c.battery_voltage_v:g} V less {c.driver_drop_v:g} V)")
+
+    def _say(self, text: str) -> None:
+        print(f"emulator: t={self.t:.3f} s {text}", file=sys.stderr, flush=True)
+
+    def run(self) -> dict:
+        opt, fw = self.options, self.firmware
+        dt = fw.period_s
+        wall_dt = dt / opt.speed
+        start = time.perf_counter()
+        k = 0
+        while not self._stop:
+            now = time.perf_counter()
+            self._receive(now)
+            self._process(now)
+            self._send(now)
+            if now >= start + k * wall_dt:
+                self.t = t = k * dt
+                if opt.duration_s is not None and t >= opt.duration_s:
+                    break
+                self.plant.tick(t)
+                self._console()
+                k += 1
+            self._wait(start + k * wall_dt)
+        fw.run_line(b"m 0 0", now_s=self.t)  # the motors stop before the port closes
+        self.port.close()
+        return self.stats
+
+    # the wire --------------------------------------------------------------------------
+
+    def _receive(self, now: float) -> None:
+        if self._gone:
+            if not self.port.reopen():
+                return
+            self._gone = False
+            self._say(f"port {self.port.device_path} is back")
+        try:
+            data = self.port.read()
+        except PortGone:
+            if self.port.device_path is not None:
+                self._gone = True  # one end of a pair went away: keep the robot, wait for the path
+                self._say(f"port {self.port.device_path} went away")
+            elif self._client_open:
+                self._client_open = False
+                self._say("port closed by the client")
+            return
+        if not self._client_open:
+            self._client_open = True  # EIO gave way: somebody opened the slave, DTR fell
+            self.stats["reboots"] += 1
+            self.firmware.reboot(now_s=self.t, boot_s=self.options.boot_s)
+            self._rx.clear()
+            self._tx.clear()
+            self._say(f"port opened: DTR reset, {self.options.boot_s:g} s of bootloader")
+        if not data:
+            return
+        self.stats["bytes_in"] += len(data)
+        free = max(now, self._rx_free)
+        for b in data:
+            free += self.byte_s
+            self._rx.append((free, b))
+        self._rx_free = free
+
+    def _process(self, now: float) -> None:
+        rx, fw = self._rx, self.firmware
+        while rx and rx[0][0] <= now:
+            at, b = rx.popleft()
+            reply = fw.feed(bytes((b,)), now_s=self.t)
+            if reply:
+                self.stats["commands"] += 1
+                if reply == b"Invalid Command\r\n":
+                    self.stats["invalid"] += 1
+                if not self._tx:
+                    # the reply starts as its command's CR has arrived: loop() runs in microseconds
+                    self._tx_due = at + self.byte_s
+                self._tx += reply
+
+    def _send(self, now: float) -> None:
+        if not self._tx:
+            return
+        n = min(len(self._tx), int((now - self._tx_due) / self.byte_s) + 1) if now >= self._tx_due else 0
+        if n <= 0:
+            return
+        try:
+            self.port.write(bytes(self._tx[:n]))
+        except PortGone:
+            pass  # a client that left loses its reply, as on a wire
+        self.stats["bytes_out"] += n
+        del self._tx[:n]
+        self._tx_due += n * self.byte_s
+
+    def _wait(self, tick_at: float) -> None:
+        """Until the next tick, the next received byte's end or the next byte out is due."""
+        deadline = tick_at
+        if self._rx:
+            deadline = min(deadline, self._rx[0][0])
+        if self._tx:
+            deadline = min(deadline, self._tx_due)
+        wait = deadline - time.perf_counter()
+        if wait <= 0:
+            return
+        if self.port.fd >= 0 and self._client_open and not self._gone:
+            select.select([self.port.fd], [], [], wait)
+        else:
+            time.sleep(wait)  # an unheld pty with nobody on it is always "readable" (EIO)
+
+    def _console(self) -> None:
+        fw = self.firmware
+        if fw.moving != self._was_moving:
+            self._was_moving = fw.moving
+            why = "moving" if fw.moving else ("auto-stop: no m for 2 s" if fw.watchdog_tripped else "stopped")
+            self._say(why)
+        if fw.parser.overflows != self._overflows:
+            self._overflows = fw.parser.overflows
+            self._say(f"argument longer than its buffer: {self._overflows} bytes dropped so far "
+                      f"(a board would overwrite memory)")
+        if len(fw.undefined) != self._undefined:
+            self._undefined = len(fw.undefined)
+            self._say(fw.undefined[-1])
+
+
+# the host's client -----------------------------------------------------------------------
+
+
+class ReplyTimeout(LinkFailure):
+    """No reply line within the timeout: as a lost link."""
+
+
+class InvalidCommand(HilInputError):
+    """The board answered `Invalid Command`."""
+
+
+class BadReply(HilInputError):
+    """A reply that does not parse as the command's."""
+
+
+class RabClient:
+    """The host side of ROSArduinoBridge: one transaction per command. Not thread-safe."""
+
+    def __init__(self, port: serial.SerialBase, url: str, *, timeout_s: float = 1.0) -> None:
+        self.port = port
+        self.url = url
+        self.timeout_s = timeout_s
+        self.latency_s: collections.deque[float] = collections.deque(maxlen=100_000)
+
+    @classmethod
+    def open(cls, url: str, *, baud: int = 57600, timeout_s: float = 1.0) -> RabClient:
+        try:
+            port = serial.serial_for_url(url, baudrate=baud, timeout=timeout_s, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise HilInputError(f"cannot open serial port {url}: {e}") from None
+        return cls(port, url, timeout_s=timeout_s)
+
+    def close(self) -> None:
+        with contextlib.suppress(serial.SerialException, OSError):
+            self.port.close()
+
+    def __enter__(self) -> RabClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def transact(self, line: str, *, timeout_s: float | None = None) -> str:
+        """Flush, send `line` + CR, read to LF: the reply without its CR LF. ReplyTimeout
+        if no LF within the timeout (what arrived is in the message)."""
+        p = self.port
+        p.timeout = self.timeout_s if timeout_s is None else timeout_s
+        try:
+            p.reset_input_buffer()  # a late reply to an earlier line must not answer this one
+            t0 = time.perf_counter()
+            p.write(line.encode("ascii") + b"\r")
+            got = p.read_until(b"\n")
+        except (serial.SerialException, OSError) as e:
+            raise LinkFailure(f"serial port {self.url}: {e}") from None
+        if not got.endswith(b"\n"):
+            raise ReplyTimeout(f"no reply to {line!r} from {self.url} within {p.timeout:g} s"
+                               + (f" (got {bytes(got)!r})" if got else ""))
+        self.latency_s.append(time.perf_counter() - t0)
+        return got.decode("ascii", "replace").rstrip("\r\n")
+
+    def _checked(self, line: str) -> str:
+        reply = self.transact(line)
+        if reply == "Invalid Command":
+            raise InvalidCommand(f"the board answered 'Invalid Command' to {line!r}: built without USE_BASE"
+                                 + (" or without the fork's o command?" if line.startswith("o") else "?"))
+        return reply
+
+    def _ok(self, line: str) -> None:
+        reply = self._checked(line)
+        if reply != "OK":
+            raise BadReply(f"reply to {line!r} does not parse: expected 'OK', got {reply!r}")
+
+    def wait_for_board(self, *, timeout_s: float = 5.0, poll_s: float = 0.25) -> int:
+        """Poll `b` until the board answers its baud (a board resetting on open is ~2 s in
+        its bootloader). Returns the baud; HilInputError if nothing sensible came."""
+        deadline = time.monotonic() + timeout_s
+        heard = None
+        while True:
+            try:
+                reply = self.transact("b", timeout_s=min(poll_s, max(0.01, deadline - time.monotonic())))
+            except ReplyTimeout:
+                reply = None
+            if reply is not None:
+                if reply.strip().isdigit():
+                    return int(reply)
+                heard = reply
+            if time.monotonic() >= deadline:
+                break
+        if heard is None:
+            raise ReplyTimeout(f"no answer from {self.url} to 'b' within {timeout_s:g} s: no board, the wrong "
+                               f"port, the wrong baud, or still in its bootloader")
+        raise BadReply(f"{self.url} answers 'b' with {heard!r}: not ROSArduinoBridge (or the wrong baud)")
+
+    def connect(self, *, timeout_s: float = 5.0) -> int:
+        """wait_for_board, then `e` to tell a USE_BASE build from one without."""
+        baud = self.wait_for_board(timeout_s=timeout_s)
+        self.read_encoders()
+        return baud
+
+    def read_encoders(self) -> tuple[int, int]:
+        reply = self._checked("e")
+        parts = reply.split(" ")
+        try:
+            left, right = (int(x) for x in parts)
+        except ValueError:
+            raise BadReply(f"reply to 'e' does not parse: expected two integers, got {reply!r}") from None
+        return left, right
+
+    def set_speeds_ticks(self, left: int, right: int) -> None:
+        self._ok(f"m {_integer('left', left)} {_integer('right', right)}")
+
+    def set_pwm(self, left: int, right: int) -> None:
+        self._ok(f"o {_integer('left', left)} {_integer('right', right)}")
+
+    def reset_encoders(self) -> None:
+        self._ok("r")
+
+    def set_pid(self, kp, kd, ki, ko) -> None:
+        """`u kp:kd:ki:ko`: integers, as the firmware's atoi reads them (2.5 would be 2)."""
+        gains = [_integer(n, v) for n, v in (("kp", kp), ("kd", kd), ("ki", ki), ("ko", ko))]
+        if gains[3] == 0:
+            raise ValueError("ko must not be 0: the firmware divides by it")
+        self._ok("u " + ":".join(str(g) for g in gains))
+
+
+def _integer(name: str, value) -> int:
+    if isinstance(value, bool) or not float(value).is_integer():
+        raise ValueError(f"{name} must be an integer (ROSArduinoBridge reads it with atoi), got {value!r}")
+    v = int(value)
+    if not -32768 <= v <= 32767:
+        raise ValueError(f"{name} must fit the board's 16-bit int, got {v}")
+    return v
+
+
+# the host's control period for this dialect ----------------------------------------------
+
+
+def law_step(ref, d_left_rad, d_right_rad, state: TrackingState, params):
+    """The one call of the law: swap this for the shared run core's step."""
+    return tracking_step(ref, d_left_rad, d_right_rad, state, params)
+
+
+class TickLoop:
+    """One control period of the host: counts (as `e` reports them) -> odometry -> law ->
+    ticks per frame (as `m` takes them). Dead reckoning runs on the host's clock: the
+    board has none."""
+
+    def __init__(self, scenario: Scenario, *, encoder_cpr: int, frame_s: float = 0.033, carry: bool = True) -> None:
+        self.scenario = sc = scenario
+        robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
+        self.params = tracking_params(robot, sc)
+        self.state = TrackingState(sc.x0_m, sc.y0_m, sc.theta0_rad)
+        self.rad_per_count = 2.0 * math.pi / encoder_cpr
+        self.to_ticks = SpeedToTicks(encoder_cpr, frame_s, carry=carry)
+        self._prev: tuple[int, int] | None = None
+
+    def step(self, t: float, counts_left: int, counts_right: int) -> tuple[int, int]:
+        if self._prev is None:
+            self._prev = (counts_left, counts_right)
+        k = self.rad_per_count
+        dl, dr = (counts_left - self._prev[0]) * k, (counts_right - self._prev[1]) * k
+        self._prev = (counts_left, counts_right)
+        sp, self.state = law_step(self.scenario.trajectory.sample(t, unwrap=False), dl, dr, self.state, self.params)
+        return self.to_ticks(sp.w_left, sp.w_right)
+
+
+def simulate(scenario: Scenario, *, duration_s: float | None = None, control_rate_hz: float = 10.0,
+             encoder_cpr: int | None = None, carry: bool = True) -> dict:
+    """The dialect's HIL loop without a wire: plant and firmware model in this process, the
+    host's `e`/`m` as function calls at `control_rate_hz`. Returns the true path and the
+    tracking figures: lateral error and path error (m) over the run's last quarter."""
+    from twin.metrics import path_error, reference_curve
+
+    sc = scenario
+    robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
+    cpr = int(encoder_cpr or robot.encoder_cpr)
+    cfg = RosArduinoBridgeConfig(encoder_cpr=cpr, battery_voltage_v=robot.numerics["supply_voltage_v"])
+    fw = RosArduinoBridge(cfg)
+    plant = Plant(robot, fw, seed=sc.seed)
+    plant.counts_per_rad = cpr / (2.0 * math.pi)
+    plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+    loop = TickLoop(sc, encoder_cpr=cpr, frame_s=cfg.frame_s, carry=carry)
+    dur = sc.duration_s if duration_s is None else duration_s
+    per = round(1.0 / (control_rate_hz * fw.period_s))
+    n = round(dur * control_rate_hz)
+    rows = []
+    for j in range(n):
+        t = j * per * fw.period_s
+        left, right = loop.step(t, *fw.counts)
+        fw.set_speeds_ticks(left, right, now_s=t)
+        plant.advance(t, per)
+        x, y, th = plant.true_pose()
+        ref = sc.trajectory.sample(t + per * fw.period_s, unwrap=False)
+        rows.append((t + per * fw.period_s, x, y, th, ref.x, ref.y, ref.theta))
+    a = np.array(rows)
+    poly, tree = reference_curve(sc.trajectory, dur)
+    perr = path_error(a[:, 1:3], poly, tree=tree)
+    lat = -np.sin(a[:, 6]) * (a[:, 1] - a[:, 4]) + np.cos(a[:, 6]) * (a[:, 2] - a[:, 5])
+    tail = a[:, 0] >= 0.75 * dur
+    return {"carry": carry, "encoder_cpr": cpr, "control_rate_hz": control_rate_hz, "duration_s": dur,
+            "lateral_rms_m": float(np.sqrt(np.mean(lat[tail] ** 2))), "lateral_final_m": float(lat[-1]),
+            "path_error_rms_m": float(np.sqrt(np.mean(perr[tail] ** 2))), "path_error_max_m": float(perr[tail].max())}
+
+
+# a command line for manual runs and the tests (the integrator wires `twin emulate`) ------
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m hil.ros_arduino_bridge")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    em = sub.add_parser("emulate", help="the twin behind a pty, speaking ROSArduinoBridge")
+    em.add_argument("scenario", nargs="?", default="line")
+    em.add_argument("--port", default=None, help="a device path (e.g. one end of a socat pair); default a new pty")
+    em.add_argument("--encoder-cpr", type=int, default=None)
+    em.add_argument("--speed", type=float, default=1.0)
+    em.add_argument("--duration", type=float, default=None)
+    em.add_argument("--reset-on-open", action="store_true")
+    em.add_argument("--boot", type=float, default=1.6)
+    em.add_argument("--no-base", action="store_true", help="built without USE_BASE, as upstream ships")
+    em.add_argument("--json", action="store_true")
+    sm = sub.add_parser("simulate", help="the dialect's host loop against the firmware model, no wire")
+    sm.add_argument("scenario", nargs="?", default="hypotrochoid")
+    sm.add_argument("--encoder-cpr", type=int, default=None)
+    sm.add_argument("--rate", type=float, default=10.0)
+    sm.add_argument("--duration", type=float, default=None)
+    sm.add_argument("--truncate", action="store_true", help="diffdrive_arduino's truncation instead of the carry")
+    a = ap.parse_args(argv)
+    if a.cmd == "simulate":
+        print(json.dumps(simulate(load_scenario(a.scenario), duration_s=a.duration, control_rate_hz=a.rate,
+                                  encoder_cpr=a.encoder_cpr, carry=not a.truncate)))
+        return 0
+    opts = RabEmulatorOptions(speed=a.speed, duration_s=a.duration, encoder_cpr=a.encoder_cpr,
+                              reset_on_open=a.reset_on_open, boot_s=a.boot, use_base=not a.no_base)
+    emu = RabEmulator(load_scenario(a.scenario), opts, port_path=a.port)
+    signal.signal(signal.SIGTERM, emu.stop)
+    signal.signal(signal.SIGINT, emu.stop)
+    print(emu.banner(), file=sys.stderr, flush=True)
+    print("PORT", emu.port.path, flush=True)
+    stats = emu.run()
+    if a.json:
+        print(json.dumps(stats), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
