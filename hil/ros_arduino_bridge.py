@@ -210,10 +210,8 @@ class RabEmulator:
         n = min(len(self._tx), int((now - self._tx_due) / self.byte_s) + 1) if now >= self._tx_due else 0
         if n <= 0:
             return
-        try:
+        with contextlib.suppress(PortGone):  # a client that left loses its reply, as on a wire
             self.port.write(bytes(self._tx[:n]))
-        except PortGone:
-            pass  # a client that left loses its reply, as on a wire
         self.stats["bytes_out"] += n
         del self._tx[:n]
         self._tx_due += n * self.byte_s
