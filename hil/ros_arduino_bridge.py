@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 import serial
 
+from controllers.lyapunov import tracking_error
 from controllers.tracking import TrackingState, tracking_step
 from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig, SpeedToTicks
 from twin.model import load_robot
@@ -443,11 +444,40 @@ def simulate(scenario: Scenario, *, duration_s: float | None = None, control_rat
     a = np.array(rows)
     poly, tree = reference_curve(sc.trajectory, dur)
     perr = path_error(a[:, 1:3], poly, tree=tree)
-    lat = -np.sin(a[:, 6]) * (a[:, 1] - a[:, 4]) + np.cos(a[:, 6]) * (a[:, 2] - a[:, 5])
-    tail = a[:, 0] >= 0.75 * dur
+    _, X2, _ = tracking_error(a[:, 4], a[:, 5], a[:, 6], a[:, 1], a[:, 2], a[:, 3])
+    lat = np.abs(X2)
+    last20 = a[:, 0] >= a[-1, 0] - 20.0
     return {"carry": carry, "encoder_cpr": cpr, "control_rate_hz": control_rate_hz, "duration_s": dur,
-            "lateral_rms_m": float(np.sqrt(np.mean(lat[tail] ** 2))), "lateral_final_m": float(lat[-1]),
-            "path_error_rms_m": float(np.sqrt(np.mean(perr[tail] ** 2))), "path_error_max_m": float(perr[tail].max())}
+            "lateral_error_mean_last_20s_m": float(np.mean(lat[last20])), "lateral_error_final_m": float(lat[-1]),
+            "path_error_mean_last_20s_m": float(np.mean(perr[last20])),
+            "path_error_max_last_20s_m": float(perr[last20].max())}
+
+
+def open_loop_speed(w_rad_s: float, *, encoder_cpr: int, carry: bool, control_rate_hz: float = 10.0,
+                    duration_s: float = 6.0, scenario: str = "line") -> float:
+    """The mean wheel speed (rad/s, both wheels, the last half of the run) a constant
+    setpoint gets through `m`: what truncation costs where nothing closes the loop (a
+    ROS diff_drive_controller with `open_loop: true` integrates the commands as odometry)."""
+    sc = load_scenario(scenario)
+    robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
+    cfg = RosArduinoBridgeConfig(encoder_cpr=encoder_cpr, battery_voltage_v=robot.numerics["supply_voltage_v"])
+    fw = RosArduinoBridge(cfg)
+    plant = Plant(robot, fw, seed=0)
+    plant.counts_per_rad = encoder_cpr / (2.0 * math.pi)
+    plant.reset(0.0, 0.0, 0.0)
+    conv = SpeedToTicks(encoder_cpr, cfg.frame_s, carry=carry)
+    per = round(1.0 / (control_rate_hz * fw.period_s))
+    n = round(duration_s * control_rate_hz)
+    half = None
+    for j in range(n):
+        t = j * per * fw.period_s
+        if j == n // 2:
+            half = (t, plant.data.qpos[robot.left.qpos] + plant.data.qpos[robot.right.qpos])
+        fw.set_speeds_ticks(*conv(w_rad_s, w_rad_s), now_s=t)
+        plant.advance(t, per)
+    t_end = n * per * fw.period_s
+    q_end = plant.data.qpos[robot.left.qpos] + plant.data.qpos[robot.right.qpos]
+    return float((q_end - half[1]) / 2.0 / (t_end - half[0]))
 
 
 # a command line for manual runs and the tests (the integrator wires `twin emulate`) ------

@@ -4,9 +4,22 @@ the host-side client."""
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
 import numpy as np
 import pytest
+import serial
 
+from hil.ros_arduino_bridge import BadReply, InvalidCommand, RabClient, ReplyTimeout
 from twin.firmwares.ros_arduino_bridge import (
     PidState,
     RosArduinoBridge,
@@ -193,3 +206,197 @@ def test_the_batch_runs_the_same_pid_as_one_board():
         batch.tick(counts[:, 0], counts[:, 1], now_s=t)
         assert [b.pwm for b in boards] == batch.pwm.tolist(), ms
         assert [b.armed for b in boards] == batch.moving.tolist(), ms
+
+
+# the emulator over real ptys and socat --------------------------------------------------
+
+needs_socat = pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed")
+
+
+@contextlib.contextmanager
+def socat_pair(tmp_path):
+    a, b = tmp_path / "board", tmp_path / "host"
+    proc = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not (a.exists() and b.exists()):
+            assert time.monotonic() < deadline, "socat made no pty pair"
+            time.sleep(0.02)
+        yield str(a), str(b)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
+
+
+@contextlib.contextmanager
+def rab_emulator(*args: str):
+    cmd = [sys.executable, "-m", "hil.ros_arduino_bridge", "emulate", *args, "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("PORT "), (line, proc.stderr.read() if proc.poll() is not None else "")
+        proc.port = line.split()[1]
+        yield proc
+    finally:
+        alive = proc.poll() is None
+        if alive:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=10)
+        proc.alive_at_end = alive
+        proc.out, proc.err = proc.stdout.read(), proc.stderr.read()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+class DiffdriveArduino:
+    """diffdrive_arduino's ArduinoComms byte for byte: FlushIOBuffers, Write, ReadLine to
+    '\\n' with timeout_ms, and its parse of `e` (find ' ', atoi both halves)."""
+
+    def __init__(self, device: str, *, baud: int = 57600, timeout_ms: int = 1000) -> None:
+        self.port = serial.serial_for_url(device, baudrate=baud, timeout=timeout_ms / 1e3)
+
+    def send_msg(self, msg: str) -> str:
+        self.port.reset_input_buffer()
+        self.port.reset_output_buffer()
+        self.port.write(msg.encode())
+        return self.port.read_until(b"\n").decode(errors="replace")
+
+    def read_encoder_values(self) -> tuple[int, int]:
+        r = self.send_msg("e\r")
+        head, _, tail = r.partition(" ")
+        return atoi(head.encode(), 32), atoi((tail or r).encode(), 32)
+
+    def set_motor_values(self, a: int, b: int) -> None:
+        self.send_msg(f"m {a} {b}\r")
+
+    def set_pid_values(self, p: int, d: int, i: int, o: int) -> None:
+        self.send_msg(f"u {p}:{d}:{i}:{o}\r")
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@needs_socat
+def test_diffdrive_arduino_drives_the_emulator_over_socat(tmp_path):
+    with socat_pair(tmp_path) as (board, host), rab_emulator("line", "--port", board, "--encoder-cpr", "3436") as emu:
+        dd = DiffdriveArduino(host)
+        try:
+            dd.set_pid_values(20, 12, 0, 50)  # on_activate, once
+            ticks = (30, -20)
+            period = 0.1  # controller_manager update_rate 10 Hz: read(), then write()
+            log = []
+            t0 = time.monotonic()
+            k = 0
+            while time.monotonic() - t0 < 4.0:
+                log.append((time.monotonic(), *dd.read_encoder_values()))
+                dd.set_motor_values(*ticks)
+                last_m = time.monotonic()
+                k += 1
+                time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+            # the wheel speeds diffdrive_arduino computes from the counts, over the last 2 s
+            (ta, la, ra), (tb, lb, rb) = next(x for x in log if x[0] >= t0 + 2.0), log[-1]
+            frame = 0.033
+            got = ((lb - la) / (tb - ta) * frame, (rb - ra) / (tb - ta) * frame)
+            # measured: 29.0-29.1 and -19.2 ticks per frame, as the firmware model gives in
+            # process (29.11, -19.24): approached from below, the wheel parks inside the
+            # PID's dead band (|error| <= 2 ticks moves nothing at 20/50). Tolerance: the
+            # measured 1.0 tick short plus a 1 tick margin
+            assert got == (pytest.approx(ticks[0], abs=2.0), pytest.approx(ticks[1], abs=2.0)), got
+            # no more m: the board stops itself 2 s after the last one
+            stops = []
+            while time.monotonic() - last_m < 3.0:
+                stops.append((time.monotonic() - last_m, *dd.read_encoder_values()))
+                time.sleep(0.05)
+            moving = [s for s in itertools.pairwise(stops) if abs(s[1][1] - s[0][1]) > 2]
+            last_move = moving[-1][1][0]
+            # measured: the last change of more than 2 counts per 50 ms at 2.10-2.13 s after
+            # the last m (auto-stop at 2.001 s, then the braked wheel's coast); margin 0.17-0.2 s
+            assert 1.9 < last_move < 2.3, (last_move, stops)
+            assert dd.send_msg("b\r") == "57600\r\n"
+            assert dd.send_msg("q\r") == "Invalid Command\r\n"
+        finally:
+            dd.close()
+    assert emu.alive_at_end, emu.err
+    assert "encoder 3436 counts/rev (set)" in emu.err
+    assert "auto-stop" in emu.err
+
+
+@needs_socat
+def test_garbage_overlong_arguments_and_lines_without_cr_never_crash_it(tmp_path):
+    rng = np.random.default_rng(7)
+    with (socat_pair(tmp_path) as (board, host), rab_emulator("line", "--port", board) as emu,
+          serial.serial_for_url(host, baudrate=57600, timeout=0.5) as p):
+            p.write(rng.integers(0, 256, 3000, dtype=np.uint8).tobytes())  # CRs among them: replies
+            p.write(b"m " + b"9" * 200 + b" " + b"-" * 200 + b"\r")
+            p.write(b"u 1:2:3:4:5:6:7:8:9\r")
+            p.write(b"e" * 500)  # no CR at all
+            time.sleep(0.5)  # 4 kB at 57600 baud: 0.7 s on the wire
+            p.write(b"\r")  # diffdrive_arduino's send_empty_msg does this to clear a half line
+            time.sleep(1.0)
+            p.reset_input_buffer()
+            p.write(b"b\r")
+            assert p.read_until(b"\n") == b"57600\r\n"
+            p.write(b"m 10 10\r")
+            assert p.read_until(b"\n") == b"OK\r\n"
+    assert emu.alive_at_end, emu.err
+    assert "longer than its buffer" in emu.err
+
+
+def test_e_takes_what_the_wire_takes_at_57600():
+    with rab_emulator("line") as emu, RabClient.open(emu.port) as board:
+        board.connect()
+        lat, wire = [], []
+        for _ in range(100):
+            t0 = time.perf_counter()
+            left, right = board.read_encoders()
+            lat.append(time.perf_counter() - t0)
+            wire.append((2 + len(f"{left} {right}\r\n")) * 10 / 57600)
+        lat, wire = np.array(lat), np.array(wire)
+        assert np.all(lat >= wire - 1e-4), (lat - wire).min()  # never faster than the wire
+        # measured: median 0.17-0.20 ms over the wire time (2 + 5 bytes: 1.22 ms); margin 1.8 ms
+        assert np.median(lat - wire) < 2e-3, np.median(lat - wire)
+    assert emu.alive_at_end
+
+
+def test_the_client_tells_no_answer_invalid_command_and_bad_replies_apart(tmp_path):
+    with rab_emulator("line", "--no-base") as emu, RabClient.open(emu.port) as board:
+        with pytest.raises(InvalidCommand, match="USE_BASE"):
+            board.connect(timeout_s=3.0)
+        with pytest.raises(ValueError, match="kp must be an integer"):
+            board.set_pid(2.5, 12, 0, 50)
+    master, slave = os.openpty()  # a port where nobody answers, then one that answers nonsense
+    try:
+        name = os.ttyname(slave)
+        with RabClient.open(name, timeout_s=0.2) as board:
+            with pytest.raises(ReplyTimeout, match="no answer"):
+                board.wait_for_board(timeout_s=0.6)
+            stop = threading.Event()
+
+            def nonsense() -> None:  # a device that answers every line, but not in this dialect
+                while not stop.is_set():
+                    if select.select([master], [], [], 0.05)[0] and b"\r" in os.read(master, 100):
+                        os.write(master, b"hello\r\n")
+
+            th = threading.Thread(target=nonsense, daemon=True)
+            th.start()
+            try:
+                with pytest.raises(BadReply, match="not ROSArduinoBridge"):
+                    board.wait_for_board(timeout_s=0.3, poll_s=0.2)
+            finally:
+                stop.set()
+                th.join()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_dtr_reset_keeps_the_first_reply_back_for_the_bootloader():
+    with rab_emulator("line", "--reset-on-open", "--boot", "1.5") as emu:
+        t0 = time.monotonic()
+        with RabClient.open(emu.port) as board:
+            assert board.wait_for_board(timeout_s=5.0, poll_s=0.1) == 57600
+            waited = time.monotonic() - t0
+    # measured: 1.51-1.53 s (the boot, then the next 0.1 s poll at most); margin 0.32 s
+    assert 1.5 <= waited < 1.85, waited
+    assert "DTR reset" in emu.err
