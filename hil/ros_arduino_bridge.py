@@ -413,6 +413,48 @@ class TickLoop:
         return self.to_ticks(sp.w_left, sp.w_right)
 
 
+def run_over_wire(board: RabClient, scenario: Scenario, *, encoder_cpr: int, control_rate_hz: float = 10.0,
+                  duration_s: float | None = None, carry: bool = True) -> dict:
+    """The Lyapunov law driving a ROSArduinoBridge board: per control period `e`, dead
+    reckoning on the host's clock, the law, `m`. A reply that does not come is a lost
+    link: the run stops there (the board's own auto-stop halts it 2 s later; a last `m 0 0`
+    is tried). Returns the figures from the host's view (odometry, as the paper measured)."""
+    sc = scenario
+    loop = TickLoop(sc, encoder_cpr=encoder_cpr, carry=carry)
+    dur = sc.duration_s if duration_s is None else duration_s
+    period = 1.0 / control_rate_hz
+    board.reset_encoders()
+    rows = []
+    t0 = time.monotonic()
+    k = 0
+    try:
+        while True:
+            t = time.monotonic() - t0
+            if t >= dur:
+                break
+            left, right = board.read_encoders()
+            ticks = loop.step(t, left, right)
+            board.set_speeds_ticks(*ticks)
+            st = loop.state
+            rows.append((t, st.x, st.y, st.theta, *ticks))
+            k += 1
+            time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+    finally:
+        with contextlib.suppress(LinkFailure):
+            board.set_speeds_ticks(0, 0)
+    a = np.array(rows)
+    ref = sc.trajectory.sample(a[:, 0], unwrap=False)
+    _, X2, _ = tracking_error(ref.x, ref.y, ref.theta, a[:, 1], a[:, 2], a[:, 3])
+    lat = np.abs(X2)
+    last20 = a[:, 0] >= a[-1, 0] - 20.0
+    lat_ms = np.array(board.latency_s) * 1e3
+    return {"carry": carry, "encoder_cpr": encoder_cpr, "duration_s": float(a[-1, 0]),
+            "control_rate_hz_reached": (len(a) - 1) / (a[-1, 0] - a[0, 0]),
+            "odometry_lateral_error_mean_last_20s_m": float(np.mean(lat[last20])),
+            "odometry_lateral_error_final_m": float(lat[-1]),
+            "transaction_ms_median": float(np.median(lat_ms)), "transaction_ms_p99": float(np.percentile(lat_ms, 99))}
+
+
 def simulate(scenario: Scenario, *, duration_s: float | None = None, control_rate_hz: float = 10.0,
              encoder_cpr: int | None = None, carry: bool = True) -> dict:
     """The dialect's HIL loop without a wire: plant and firmware model in this process, the
@@ -502,7 +544,23 @@ def main(argv: list[str] | None = None) -> int:
     sm.add_argument("--rate", type=float, default=10.0)
     sm.add_argument("--duration", type=float, default=None)
     sm.add_argument("--truncate", action="store_true", help="diffdrive_arduino's truncation instead of the carry")
+    hl = sub.add_parser("hil", help="the law driving a ROSArduinoBridge board (or the emulator) on PORT")
+    hl.add_argument("scenario", nargs="?", default="hypotrochoid")
+    hl.add_argument("--port", required=True)
+    hl.add_argument("--encoder-cpr", type=int, required=True, help="the board's counts per wheel revolution")
+    hl.add_argument("--rate", type=float, default=10.0)
+    hl.add_argument("--duration", type=float, default=None)
+    hl.add_argument("--gains", default=None, help="kp:kd:ki:ko, integers, sent with u")
+    hl.add_argument("--truncate", action="store_true")
     a = ap.parse_args(argv)
+    if a.cmd == "hil":
+        with RabClient.open(a.port) as board:
+            board.connect()
+            if a.gains:
+                board.set_pid(*(float(g) for g in a.gains.split(":")))
+            print(json.dumps(run_over_wire(board, load_scenario(a.scenario), encoder_cpr=a.encoder_cpr,
+                                           control_rate_hz=a.rate, duration_s=a.duration, carry=not a.truncate)))
+        return 0
     if a.cmd == "simulate":
         print(json.dumps(simulate(load_scenario(a.scenario), duration_s=a.duration, control_rate_hz=a.rate,
                                   encoder_cpr=a.encoder_cpr, carry=not a.truncate)))

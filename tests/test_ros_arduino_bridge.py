@@ -277,6 +277,30 @@ class DiffdriveArduino:
         self.port.close()
 
 
+def _in_process_speeds(ticks, cpr: int, period_s: float) -> tuple[float, float]:
+    """What `twin sim` with this firmware gives for `m` at a fixed rate: ticks per frame
+    over 2-4 s, the window the wire test measures."""
+    import math
+
+    from twin.model import load_robot
+    from twin.plant import Plant
+
+    robot = load_robot("scene")
+    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=cpr))
+    plant = Plant(robot, fw)
+    plant.counts_per_rad = cpr / (2 * math.pi)
+    plant.reset(0.0, 0.0, 0.0)
+    per = round(period_s / fw.period_s)
+    at = {}
+    for j in range(round(4.0 / period_s)):
+        t = j * period_s
+        fw.set_speeds_ticks(*ticks, now_s=t)
+        plant.advance(t, per)
+        at[j + 1] = tuple(fw.counts)
+    a, b = at[round(2.0 / period_s)], at[round(4.0 / period_s)]
+    return (b[0] - a[0]) / 2.0 * 0.033, (b[1] - a[1]) / 2.0 * 0.033
+
+
 @needs_socat
 def test_diffdrive_arduino_drives_the_emulator_over_socat(tmp_path):
     with socat_pair(tmp_path) as (board, host), rab_emulator("line", "--port", board, "--encoder-cpr", "3436") as emu:
@@ -303,6 +327,9 @@ def test_diffdrive_arduino_drives_the_emulator_over_socat(tmp_path):
             # PID's dead band (|error| <= 2 ticks moves nothing at 20/50). Tolerance: the
             # measured 1.0 tick short plus a 1 tick margin
             assert got == (pytest.approx(ticks[0], abs=2.0), pytest.approx(ticks[1], abs=2.0)), got
+            # the firmware model in process, the same m at the same rate: the same wheels
+            # (measured: 0.004-0.10 ticks per frame apart; margin 0.2)
+            assert got == pytest.approx(_in_process_speeds(ticks, 3436, period), abs=0.3)
             # no more m: the board stops itself 2 s after the last one
             stops = []
             while time.monotonic() - last_m < 3.0:
