@@ -427,3 +427,16 @@ def test_a_dtr_reset_keeps_the_first_reply_back_for_the_bootloader():
     # measured: 1.51-1.53 s (the boot, then the next 0.1 s poll at most); margin 0.32 s
     assert 1.5 <= waited < 1.85, waited
     assert "DTR reset" in emu.err
+
+
+def test_command_in_rad_s_sends_what_a_carrying_host_would():
+    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=3436))
+    want = 1.3 * 3436 / (2 * np.pi) * 0.033
+    sent = []
+    for k in range(100):
+        fw.command(1.3, -1.3, now_s=k * 0.1)
+        sent.append(fw.pid.target.tolist())
+    assert fw.armed and abs(np.mean([s[0] for s in sent]) - want) < 0.01
+    fw.command(1.3, -1.3, now_s=10.0, enable=False)
+    assert not fw.armed and fw.duty == [0.0, 0.0]
+    assert fw.last_command_s == pytest.approx(10.0)

@@ -276,9 +276,10 @@ class RosArduinoBridge:
     `twin.firmware.Firmware`: `tick`, `reset`, `counts`, `measured_rad_s`, `duty`, `armed`
     (`moving`), `watchdog_tripped` (the auto-stop fired), `saturated`."""
 
-    def __init__(self, config: RosArduinoBridgeConfig | None = None) -> None:
+    def __init__(self, config: RosArduinoBridgeConfig | None = None, *, carry: bool = True) -> None:
         self.config = c = config or RosArduinoBridgeConfig()
         self._rad_s_per_tick = 2.0 * math.pi / c.encoder_cpr / c.frame_s
+        self._to_ticks = SpeedToTicks(c.encoder_cpr, c.frame_s, carry=carry)
         self.parser = Parser(c.arg_buffer_bytes)
         self.undefined: list[str] = []  # what a board would do undefined things on, newest last
         self._raw = [0, 0]
@@ -457,6 +458,23 @@ class RosArduinoBridge:
     def set_speeds_ticks(self, left: int, right: int, *, now_s: float) -> None:
         """What an `m left right` does, for a run without the wire (twin sim)."""
         self.run_command(ord("m"), str(int(left)).encode(), str(int(right)).encode(), now_s=now_s)
+
+    def command(self, w_left: float, w_right: float, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
+        """`twin.firmware.Firmware.command`'s shape for `twin sim`: wheel setpoints (rad/s)
+        become the `m` a host would send (`SpeedToTicks`, fraction carried unless the
+        firmware was made with carry=False). This board has no arming: `arm` is ignored;
+        `enable=False` sends `m 0 0`."""
+        del arm
+        if not enable:
+            self._to_ticks.reset()
+            self.set_speeds_ticks(0, 0, now_s=now_s)
+            return
+        self.set_speeds_ticks(*self._to_ticks(w_left, w_right), now_s=now_s)
+
+    @property
+    def last_command_s(self) -> float:
+        """When the last `m` or `o` came (s, on the caller's clock): what the auto-stop counts from."""
+        return self._boot_s + self.last_motor_command_ms / 1e3
 
 
 class SpeedToTicks:
