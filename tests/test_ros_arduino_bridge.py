@@ -178,6 +178,8 @@ def test_speed_to_ticks_carries_the_fraction():
     conv = SpeedToTicks(3436, 0.033)
     want = 1.3 / (2 * np.pi / 3436) * 0.033  # 23.44 ticks per frame
     sent = [conv(1.3, -1.3) for _ in range(100)]
+    # exact bound: the carried residual stays within half a tick, so over 100 periods the
+    # mean is off by at most 0.005 tick; 0.01 leaves a factor of two
     assert abs(np.mean([s[0] for s in sent]) - want) < 0.01
     assert abs(np.mean([s[1] for s in sent]) + want) < 0.01
     trunc = SpeedToTicks(3436, 0.033, carry=False)
@@ -380,7 +382,8 @@ def test_e_takes_what_the_wire_takes_at_57600():
             lat.append(time.perf_counter() - t0)
             wire.append((2 + len(f"{left} {right}\r\n")) * 10 / 57600)
         lat, wire = np.array(lat), np.array(wire)
-        assert np.all(lat >= wire - 1e-4), (lat - wire).min()  # never faster than the wire
+        # never faster than the wire; 0.1 ms for the clocks' granularity at both ends
+        assert np.all(lat >= wire - 1e-4), (lat - wire).min()
         # measured: median 0.17-0.20 ms over the wire time (2 + 5 bytes: 1.22 ms); margin 1.8 ms
         assert np.median(lat - wire) < 2e-3, np.median(lat - wire)
     assert emu.alive_at_end
