@@ -381,6 +381,33 @@ def _integer(name: str, value) -> int:
     return v
 
 
+def measure_latency(board: RabClient, *, n: int = 1000, drive_ticks: int = 300, settle_s: float = 3.0) -> dict:
+    """Request-to-reply time of `e` (and of `m`, every tenth), in ms, with the wheels
+    turning at `drive_ticks` per frame so the counts have their working length; and the
+    wire time of each, so "never faster than the wire" can be checked. For `twin bench`."""
+    t_end = time.monotonic() + settle_s
+    while time.monotonic() < t_end:
+        board.set_speeds_ticks(drive_ticks, -drive_ticks)
+        time.sleep(0.05)
+    byte_ms = 10.0 / board.port.baudrate * 1e3
+    e, m, wire = [], [], []
+    try:
+        for k in range(n):
+            t0 = time.perf_counter()
+            left, right = board.read_encoders()
+            e.append((time.perf_counter() - t0) * 1e3)
+            wire.append((2 + len(f"{left} {right}\r\n")) * byte_ms)
+            if k % 10 == 0:
+                t0 = time.perf_counter()
+                board.set_speeds_ticks(drive_ticks, -drive_ticks)
+                m.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        board.set_speeds_ticks(0, 0)
+    return {"e_ms_median": float(np.median(e)), "e_ms_p99": float(np.percentile(e, 99)),
+            "e_wire_ms_median": float(np.median(wire)), "e_faster_than_wire": int(np.sum(np.array(e) < np.array(wire))),
+            "m_ms_median": float(np.median(m)), "m_ms_p99": float(np.percentile(m, 99)), "baud": board.port.baudrate}
+
+
 # the host's control period for this dialect ----------------------------------------------
 
 
@@ -552,7 +579,15 @@ def main(argv: list[str] | None = None) -> int:
     hl.add_argument("--duration", type=float, default=None)
     hl.add_argument("--gains", default=None, help="kp:kd:ki:ko, integers, sent with u")
     hl.add_argument("--truncate", action="store_true")
+    bn = sub.add_parser("bench", help="request-to-reply latency of e and m on PORT")
+    bn.add_argument("--port", required=True)
+    bn.add_argument("-n", type=int, default=1000)
     a = ap.parse_args(argv)
+    if a.cmd == "bench":
+        with RabClient.open(a.port) as board:
+            board.connect()
+            print(json.dumps(measure_latency(board, n=a.n)))
+        return 0
     if a.cmd == "hil":
         with RabClient.open(a.port) as board:
             board.connect()
