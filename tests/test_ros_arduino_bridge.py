@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import os
 import select
 import shutil
@@ -31,6 +32,8 @@ from twin.firmwares.ros_arduino_bridge import (
     do_pid,
     update_pid,
 )
+from twin.model import load_robot
+from twin.plant import Plant
 
 # the exact integer PID -----------------------------------------------------------------
 
@@ -282,11 +285,6 @@ class DiffdriveArduino:
 def _in_process_speeds(ticks, cpr: int, period_s: float) -> tuple[float, float]:
     """What `twin sim` with this firmware gives for `m` at a fixed rate: ticks per frame
     over 2-4 s, the window the wire test measures."""
-    import math
-
-    from twin.model import load_robot
-    from twin.plant import Plant
-
     robot = load_robot("scene")
     fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=cpr))
     plant = Plant(robot, fw)
