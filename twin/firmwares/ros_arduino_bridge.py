@@ -25,8 +25,9 @@ diffdrive_arduino talks to; docs/ros_arduino_bridge.md has the line references):
   with USE_BASE defined, is a Pololu VNH5019; see `RosArduinoBridgeConfig`): enable held
   high and PWM on the direction inputs, so the off-time brakes (both low sides on) and the
   mean motor voltage is linear in duty, `duty * (supply - drop)`. The L298's drop is
-  taken as a constant 2.0 V (its datasheet's total saturation drop is 1.8 V typical at
-  1 A), so `supply_voltage_v`, what the plant multiplies duty by, is 12 - 2 = 10 V.
+  taken as a constant 2.0 V (a bipolar bridge's two saturation drops, about 2 V at
+  1 A: an estimate of the datasheet class, it grows with current), so
+  `supply_voltage_v`, what the plant multiplies duty by, is 12 - 2 = 10 V.
 - Encoders: the firmware's counters are longs from boot; `r` zeroes them. The plant's
   counts are absolute, so the model keeps an offset.
 
