@@ -49,12 +49,13 @@ import numpy as np
 import serial
 
 from controllers.lyapunov import tracking_error
-from controllers.tracking import TrackingState, tracking_step
+from twin.config import tracking_params
 from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig, SpeedToTicks
 from twin.model import load_robot
 from twin.plant import Plant
+from twin.record import Record
 from twin.scenario import Scenario, load_scenario
-from twin.sim import tracking_params
+from twin.step import ControlParams, ControlState, Observation, control_step
 
 from .emulator import PortGone, RawPort
 from .host import HilInputError, LinkFailure
@@ -411,11 +412,6 @@ def measure_latency(board: RabClient, *, n: int = 1000, drive_ticks: int = 300, 
 # the host's control period for this dialect ----------------------------------------------
 
 
-def law_step(ref, d_left_rad, d_right_rad, state: TrackingState, params):
-    """The one call of the law: swap this for the shared run core's step."""
-    return tracking_step(ref, d_left_rad, d_right_rad, state, params)
-
-
 class TickLoop:
     """One control period of the host: counts (as `e` reports them) -> odometry -> law ->
     ticks per frame (as `m` takes them). Dead reckoning runs on the host's clock: the
@@ -424,20 +420,21 @@ class TickLoop:
     def __init__(self, scenario: Scenario, *, encoder_cpr: int, frame_s: float = 0.033, carry: bool = True) -> None:
         self.scenario = sc = scenario
         robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-        self.params = tracking_params(robot, sc)
-        self.state = TrackingState(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        self.rad_per_count = 2.0 * math.pi / encoder_cpr
+        # the law on odometry only: a board like this has no external tracker
+        self.params = ControlParams(tracking_params(robot, sc), 2.0 * math.pi / encoder_cpr, truth=False)
+        self.state: ControlState | None = None
         self.to_ticks = SpeedToTicks(encoder_cpr, frame_s, carry=carry)
-        self._prev: tuple[int, int] | None = None
+        self.record: Record | None = None
 
     def step(self, t: float, counts_left: int, counts_right: int) -> tuple[int, int]:
-        if self._prev is None:
-            self._prev = (counts_left, counts_right)
-        k = self.rad_per_count
-        dl, dr = (counts_left - self._prev[0]) * k, (counts_right - self._prev[1]) * k
-        self._prev = (counts_left, counts_right)
-        sp, self.state = law_step(self.scenario.trajectory.sample(t, unwrap=False), dl, dr, self.state, self.params)
-        return self.to_ticks(sp.w_left, sp.w_right)
+        """`twin.step.control_step` on the counts `e` gave; the ticks for `m`."""
+        sc = self.scenario
+        if self.state is None:
+            self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad, counts=(counts_left, counts_right))
+        ref = sc.trajectory.sample(t, unwrap=False)
+        self.record, self.state = control_step(t, ref, counts_left, counts_right, Observation(), self.state,
+                                               self.params)
+        return self.to_ticks(self.record.wL_cmd, self.record.wR_cmd)
 
 
 def run_over_wire(board: RabClient, scenario: Scenario, *, encoder_cpr: int, control_rate_hz: float = 10.0,
@@ -462,8 +459,8 @@ def run_over_wire(board: RabClient, scenario: Scenario, *, encoder_cpr: int, con
             left, right = board.read_encoders()
             ticks = loop.step(t, left, right)
             board.set_speeds_ticks(*ticks)
-            st = loop.state
-            rows.append((t, st.x, st.y, st.theta, *ticks))
+            rec = loop.record
+            rows.append((t, rec.x_odom, rec.y_odom, rec.theta_odom, *ticks))
             k += 1
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
     finally:

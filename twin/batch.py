@@ -45,10 +45,13 @@ POSE_PARAMS = ("x0_m", "y0_m", "theta0_rad")
 
 def params(scenario: Scenario) -> tuple[str, ...]:
     """The names a batch varies per robot, for this scenario's firmware kind."""
+    from dataclasses import fields
+
+    from .config import GAIN_NAMES
     from .firmwares import kind
 
-    checks = getattr(kind(scenario.firmware.kind).config, "CHECKS", {})
-    gains = tuple(k for k, rule in checks.items() if rule == "nonneg")
+    names = {f.name for f in fields(kind(scenario.firmware.kind).config)}
+    gains = tuple(k for k in GAIN_NAMES if k in names)
     return ("K1", "K2", *gains, *POSE_PARAMS, *MODEL_PARAMS, "encoder_cpr")
 
 
@@ -112,7 +115,9 @@ class BatchRun:
         self.robot = robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
         self.config = cfg = resolve(sc, robot)
         self.params = p = _as_params(params(sc), _defaults(sc, robot, cfg.firmware), values, n)
-        fw_values = {k: p[k] for k in params(sc) if hasattr(cfg.firmware, k) and k != "encoder_cpr"}
+        # an integer firmware's gains stay integers (its PID is integer arithmetic)
+        fw_values = {k: (p[k].astype(np.int64) if isinstance(getattr(cfg.firmware, k), int) else p[k])
+                     for k in params(sc) if hasattr(cfg.firmware, k) and k != "encoder_cpr"}
         self.fw_config = replace(cfg.firmware, encoder_cpr=p["encoder_cpr"].astype(np.int64), **fw_values)
         self.tracking = tracking_params(robot, sc, K1=p["K1"], K2=p["K2"])
         self.nthread = nthread or os.cpu_count() or 1

@@ -72,8 +72,12 @@ class RunConfig:
         return {"K1": law.K1, "K2": law.K2, **firmware_gains(self.firmware)}
 
 
+#: the firmware gains a run reports and a batch may vary, whichever kind has them
+GAIN_NAMES = ("kp", "ki", "kd", "ko")
+
+
 def firmware_gains(fw_config: Any) -> dict[str, float]:
-    return {k: getattr(fw_config, k) for k in ("kp", "ki", "kd", "ko") if hasattr(fw_config, k)}
+    return {k: getattr(fw_config, k) for k in GAIN_NAMES if hasattr(fw_config, k)}
 
 
 def tracking_params(robot: Robot, sc: Scenario, **law_overrides: Any) -> TrackingParams:

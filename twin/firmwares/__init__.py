@@ -66,7 +66,8 @@ class Kind:
 
     config: type
     firmware: Callable[..., FirmwareModel]
-    #: config fields that come from the model (MJCF numerics) unless the scenario sets them
+    #: config fields that come from the model (MJCF numerics) unless the scenario sets them:
+    #: "name" (the numeric of that name) or "field=numeric"
     from_model: tuple[str, ...] = ()
 
 
@@ -124,7 +125,11 @@ def resolve_config(spec: FirmwareSpec, model_numerics: dict[str, float]) -> Any:
     the keys the kind takes from the model, then the config class's own defaults (the
     one place each software default is written)."""
     k = kind(spec.kind)
-    values = {name: model_numerics[name] for name in k.from_model if name in model_numerics}
+    values = {}
+    for item in k.from_model:  # "field" or "field=numeric"
+        name, _, numeric = item.partition("=")
+        if (numeric or name) in model_numerics:
+            values[name] = model_numerics[numeric or name]
     if "encoder_cpr" in values:
         values["encoder_cpr"] = int(values["encoder_cpr"])
     values.update(spec.settings)

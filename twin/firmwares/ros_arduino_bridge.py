@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -69,6 +69,15 @@ class RosArduinoBridgeConfig:
     int_bits: the width of C's int (16 on AVR; 32 on an ARM or ESP32 build).
     """
 
+    kind: ClassVar[str] = "ros_arduino_bridge"
+    #: what a scenario's value must be (twin.scenario checks, naming the key); the gains
+    #: are integers because `u` sends integers
+    CHECKS: ClassVar[dict[str, str]] = {
+        "encoder_cpr": "positive_int", "pid_rate_hz": "positive_int", "max_pwm": "positive_int",
+        "auto_stop_interval_ms": "positive_int", "baud": "positive_int", "kp": "nonneg_int", "kd": "nonneg_int",
+        "ki": "nonneg_int", "ko": "positive_int", "battery_voltage_v": "positive", "driver_drop_v": "nonneg",
+        "pwm_full_scale": "positive_int", "period_s": "positive", "use_base": "bool", "raw_pwm_command": "bool",
+        "int_bits": "positive_int", "arg_buffer_bytes": "positive_int"}
     encoder_cpr: int = 6400
     pid_rate_hz: int = 30
     max_pwm: int = 255
@@ -89,7 +98,7 @@ class RosArduinoBridgeConfig:
     arg_buffer_bytes: int = 16  # char argv1[16], argv2[16]
 
     def __post_init__(self) -> None:
-        if self.encoder_cpr <= 0:
+        if np.any(np.asarray(self.encoder_cpr) <= 0):
             raise ValueError(f"encoder_cpr must be > 0, got {self.encoder_cpr}")
         if not 0 < self.pid_rate_hz <= 1000:
             raise ValueError(f"pid_rate_hz must be in 1..1000, got {self.pid_rate_hz}")
@@ -289,9 +298,18 @@ class RosArduinoBridge:
 
     # the plug-in interface --------------------------------------------------------
 
+    kind: ClassVar[str] = "ros_arduino_bridge"
+    n: ClassVar[None] = None
+
     @property
     def period_s(self) -> float:
         return self.config.period_s
+
+    def gains(self) -> dict[str, float]:
+        return {"kp": self.kp, "kd": self.kd, "ki": self.ki, "ko": self.ko}
+
+    def host_driver(self) -> _Driver:
+        return _Driver(self)
 
     @property
     def supply_voltage_v(self) -> float:
@@ -478,6 +496,20 @@ class RosArduinoBridge:
         return self._boot_s + self.last_motor_command_ms / 1e3
 
 
+class _Driver:
+    """The host in the same process, as diffdrive_arduino (with the fraction carried):
+    `e` reads the counters (their value at the last loop pass, at most `period_s` old),
+    `m` takes the wheel speeds in ticks per frame."""
+
+    def __init__(self, fw: Any) -> None:
+        self.fw = fw
+        self.send = fw.command
+
+    def counts(self, plant: Any) -> tuple[Any, Any]:
+        c = self.fw.counts
+        return c[0], c[1]
+
+
 class SpeedToTicks:
     """Wheel speeds (rad/s) to `m`'s ticks per PID frame, for one control period at a time.
 
@@ -577,3 +609,100 @@ class RosArduinoBridgeBatch:
         self.moving &= ~stop
         d = self.duty
         return d[:, 0], d[:, 1]
+
+
+class RosArduinoBridgeN:
+    """N boards behind the plug-in interface, for `twin.batch`: `RosArduinoBridgeBatch`'s
+    integer PID and auto-stop over arrays, with the host's rad/s-to-ticks carry per robot
+    and the frame-to-frame speed estimate that `RosArduinoBridge` reports. Robot i equals a
+    `RosArduinoBridge` run of the same config (a test holds them together)."""
+
+    kind: ClassVar[str] = "ros_arduino_bridge"
+
+    def __init__(self, config: RosArduinoBridgeConfig, *, n: int, carry: bool = True) -> None:
+        self.config = c = config
+        self.n = n
+        self._b = RosArduinoBridgeBatch(n, c, kp=_col(c.kp), kd=_col(c.kd), ki=_col(c.ki), ko=_col(c.ko))
+        cpr = np.asarray(c.encoder_cpr, dtype=float)
+        self._ticks_per_rad = cpr / (2.0 * math.pi) * c.frame_s
+        self._rad_s_per_tick = 2.0 * math.pi / cpr / c.frame_s
+        self.carry = carry
+        self.reset()
+
+    @property
+    def period_s(self) -> float:
+        return self.config.period_s
+
+    def reset(self) -> None:
+        z = np.zeros(self.n)
+        self.counts = [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
+        self.measured_rad_s = [z.copy(), z.copy()]
+        self.duty = [z.copy(), z.copy()]
+        self.saturated = [np.zeros(self.n, bool), np.zeros(self.n, bool)]
+        self._residual = [z.copy(), z.copy()]
+        self._frame_counts: np.ndarray | None = None
+
+    @property
+    def armed(self) -> np.ndarray:
+        return self._b.moving
+
+    @property
+    def watchdog_tripped(self) -> np.ndarray:
+        return self._b.watchdog_tripped
+
+    def gains(self) -> dict[str, Any]:
+        b = self._b
+        return {"kp": b.kp, "kd": b.kd, "ki": b.ki, "ko": b.ko}
+
+    def host_driver(self) -> _Driver:
+        return _Driver(self)
+
+    def tick(self, counts_left: np.ndarray, counts_right: np.ndarray, *, now_s: float) -> tuple[Any, Any]:
+        b = self._b
+        frame = b.next_pid_ms
+        dl, dr = b.tick(counts_left, counts_right, now_s=now_s)
+        self.counts[0], self.counts[1] = b.counts[:, 0].copy(), b.counts[:, 1].copy()
+        if b.next_pid_ms != frame:  # a PID frame ran: the speed over it, as the single board reports
+            if self._frame_counts is not None:
+                for i in (0, 1):
+                    self.measured_rad_s[i] = (b.counts[:, i] - self._frame_counts[:, i]) * self._rad_s_per_tick
+            self._frame_counts = b.counts.copy()
+        self.duty[0], self.duty[1] = dl, dr
+        self.saturated[0], self.saturated[1] = b.saturated[:, 0], b.saturated[:, 1]
+        return dl, dr
+
+    def command(self, w_left: Any, w_right: Any, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
+        del arm
+        ticks = []
+        for i, w in enumerate((w_left, w_right)):
+            x = np.asarray(w) * self._ticks_per_rad
+            if self.carry:
+                x = x + self._residual[i]
+                k = np.floor(x + 0.5)
+                self._residual[i] = x - k
+            else:
+                k = np.trunc(x)
+            ticks.append(k.astype(np.int64))
+        if not enable:
+            ticks = [np.zeros(self.n, np.int64)] * 2
+        self._b.set_speeds_ticks(ticks[0], ticks[1], now_s=now_s)
+
+
+def _col(g: Any) -> Any:
+    """A per-robot gain as the (n, 1) column RosArduinoBridgeBatch takes, or the scalar."""
+    a = np.asarray(g)
+    return a.astype(np.int64)[:, None] if a.ndim else g
+
+
+def _make(config: RosArduinoBridgeConfig, *, n: int | None = None) -> Any:
+    return RosArduinoBridge(config) if n is None else RosArduinoBridgeN(config, n=n)
+
+
+def _register() -> None:
+    from . import Kind, register
+
+    register("ros_arduino_bridge", Kind(RosArduinoBridgeConfig, _make,
+                                        from_model=("encoder_cpr", "battery_voltage_v=supply_voltage_v")))
+
+
+_register()
