@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from ._ops import ops
 
@@ -220,11 +221,13 @@ class FigureEight(Trajectory):
 
 
 class Spline(Trajectory):
-    """A natural cubic spline through timed waypoints (t_i, x_i, y_i), C2 in time.
+    """A natural cubic spline through timed waypoints (t_i, x_i, y_i), C2 in time: scipy's
+    `CubicSpline(bc_type="natural")` of x and y together.
 
     Before the first waypoint time the curve is held at its start; after the last it goes
     on in a straight line at the final velocity, so a run longer than the waypoints does
-    not stop dead (a stop has no heading).
+    not stop dead (a stop has no heading). The natural ends have zero second derivative,
+    so that line joins the spline without a jump in acceleration.
     """
 
     def __init__(self, times_s, xs_m, ys_m) -> None:
@@ -233,47 +236,23 @@ class Spline(Trajectory):
             raise ValueError(f"spline needs at least 2 waypoints, got {t.size}")
         if np.any(np.diff(t) <= 0):
             raise ValueError("spline waypoint times must increase strictly")
-        self._t = t
-        self._cx = self._coefficients(t, np.asarray(xs_m, dtype=float))
-        self._cy = self._coefficients(t, np.asarray(ys_m, dtype=float))
-
-    @staticmethod
-    def _coefficients(t: np.ndarray, y: np.ndarray) -> np.ndarray:
-        if y.shape != t.shape:
-            raise ValueError(f"spline needs one coordinate per time, got {y.size} for {t.size}")
-        n = t.size
-        h = np.diff(t)
-        a = np.zeros((n, n))
-        rhs = np.zeros(n)
-        a[0, 0] = a[-1, -1] = 1.0  # natural ends: second derivative zero
-        for i in range(1, n - 1):
-            a[i, i - 1], a[i, i], a[i, i + 1] = h[i - 1], 2.0 * (h[i - 1] + h[i]), h[i]
-            rhs[i] = 6.0 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1])
-        m = np.linalg.solve(a, rhs)  # second derivatives at the knots
-        # per segment: y = c0 + c1 u + c2 u^2 + c3 u^3, u = t - t_i
-        c0 = y[:-1]
-        c1 = (y[1:] - y[:-1]) / h - h * (2.0 * m[:-1] + m[1:]) / 6.0
-        c2 = m[:-1] / 2.0
-        c3 = (m[1:] - m[:-1]) / (6.0 * h)
-        return np.stack([c0, c1, c2, c3], axis=1)
-
-    def _eval(self, c: np.ndarray, t):
-        tt = np.asarray(t, dtype=float)
-        i = np.clip(np.searchsorted(self._t, tt, side="right") - 1, 0, self._t.size - 2)
-        u = np.clip(tt, self._t[0], self._t[-1]) - self._t[i]
-        c0, c1, c2, c3 = c[i, 0], c[i, 1], c[i, 2], c[i, 3]
-        p = c0 + u * (c1 + u * (c2 + u * c3))
-        dp = c1 + u * (2.0 * c2 + 3.0 * u * c3)
-        ddp = 2.0 * c2 + 6.0 * u * c3
-        after = tt > self._t[-1]
-        p = np.where(after, p + dp * (tt - self._t[-1]), p)
-        ddp = np.where(after | (tt < self._t[0]), 0.0, ddp)
-        return p, dp, ddp
+        x, y = np.asarray(xs_m, dtype=float), np.asarray(ys_m, dtype=float)
+        for name, c in (("xs_m", x), ("ys_m", y)):
+            if c.shape != t.shape:
+                raise ValueError(f"spline needs one {name} per time, got {c.size} for {t.size}")
+        self._t0, self._t1 = float(t[0]), float(t[-1])
+        # one spline of shape (n, 2): x and y share the knots, one call evaluates both
+        self._cs = CubicSpline(t, np.column_stack([x, y]), bc_type="natural")
+        self._dcs, self._ddcs = self._cs.derivative(1), self._cs.derivative(2)
 
     def derivatives(self, t):
-        x, dx, ddx = self._eval(self._cx, t)
-        y, dy, ddy = self._eval(self._cy, t)
-        out = (x, y, dx, dy, ddx, ddy)
+        tt = np.asarray(t, dtype=float)
+        tc = np.clip(tt, self._t0, self._t1)
+        p, dp, ddp = self._cs(tc), self._dcs(tc), self._ddcs(tc)
+        after = (tt > self._t1)[..., None]
+        p = np.where(after, p + dp * (tt - self._t1)[..., None], p)
+        ddp = np.where(after | (tt < self._t0)[..., None], 0.0, ddp)
+        out = (p[..., 0], p[..., 1], dp[..., 0], dp[..., 1], ddp[..., 0], ddp[..., 1])
         if np.ndim(t) == 0:
             return tuple(float(v) for v in out)
         return out
