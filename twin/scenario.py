@@ -3,15 +3,22 @@
     sc = load_scenario("hypotrochoid")                     # built-in
     sc = load_scenario("my_run.toml", overrides=["controller.K1=0.2", "duration_s=60"])
 
-A scenario file (every table and key optional except `trajectory.kind`):
+A scenario file, with every key (all optional except `trajectory.kind` and a spline's
+three arrays; docs/scenarios.md has each key's unit, default and range, and a test holds
+that page to this code):
 
-    name = "circle test"
+    name = "circle test"             # default: the file's name
     duration_s = 60.0
     model = "scene"                  # a model name or a path to an MJCF file
     seed = 0                         # for noise disturbances
+    include = ["base.toml"]          # built-in names or paths, merged first (see load_raw)
     [trajectory]                     # kind plus that class's parameters (SI units)
-    kind = "circle"
-    radius_m = 0.5
+    kind = "circle"                  # lissajous: a_m b_m omega_rad_s x0_m
+    radius_m = 0.5                   # hypotrochoid: a_m b_m p_rad_s q_rad_s
+    omega_rad_s = 0.2                # circle: radius_m omega_rad_s cx_m cy_m phase_rad
+    cx_m = 0.0                       # line: speed_m_s heading_rad x0_m y0_m
+    cy_m = 0.0                       # figure_eight: a_m omega_rad_s x0_m y0_m
+    phase_rad = -1.5707963267948966  # spline: times_s xs_m ys_m (arrays, all three needed)
     [initial_pose]
     x_m = 0.0
     y_m = 0.0
@@ -30,11 +37,12 @@ A scenario file (every table and key optional except `trajectory.kind`):
     [timing]
     physics_timestep_s = 0.001       # default: the MJCF's <option timestep>
     control_rate_hz = 100.0
-    [[disturbances]]
-    kind = "wheel_block"
-    start_s = 70.0
-    duration_s = 1.5
-    wheel = "right"
+    [[disturbances]]                 # kind, start_s, duration_s, plus the kind's own keys:
+    kind = "wheel_block"             # wheel_block: wheel torque_nm
+    start_s = 70.0                   # shove: force_n = [fx, fy]
+    duration_s = 1.5                 # slippery_floor: friction region_m = [x0, x1, y0, y1]
+    wheel = "right"                  # motor_fault: wheel voltage_factor open_circuit
+                                     # encoder_noise: counts_std wheel
 
 Unknown keys are errors, with a "did you mean". Everything is checked here, before a
 model is compiled, and raised as `ScenarioError` with one line naming the key.
@@ -44,6 +52,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import inspect
 import math
 import tomllib
 from dataclasses import dataclass, fields
@@ -154,12 +163,24 @@ def _build_trajectory(spec: Any) -> tuple[str, Trajectory]:
     if kind not in TRAJECTORIES:
         raise ScenarioError(f"unknown trajectory kind '{kind}'{_hint(str(kind), TRAJECTORIES)}")
     cls = TRAJECTORIES[kind]
-    known = {"times_s", "xs_m", "ys_m"} if kind == "spline" else {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    # the constructor's signature is the list of keys: dataclass fields, or Spline's arguments
+    params = inspect.signature(cls).parameters
+    known = set(params)
     for k, v in spec.items():
         if k not in known:
             raise _unknown("trajectory.", k, known)
-        if kind != "spline":
+        if kind == "spline":  # the spline's keys are its waypoints, one array each
+            if not isinstance(v, list):
+                raise ScenarioError(f"'trajectory.{k}' must be an array of numbers, got {v!r}")
+            spec[k] = [_number(f"trajectory.{k}[{j}]", x) for j, x in enumerate(v)]
+        else:
             _number(f"trajectory.{k}", v)
+    # named here, so the message is the keys a file needs, not Python's "missing 3 positional arguments"
+    required = [n for n, p in params.items() if p.default is inspect.Parameter.empty]
+    missing = [n for n in required if n not in spec]
+    if missing:
+        raise ScenarioError(f"trajectory kind '{kind}' needs {', '.join(required)}; missing "
+                            + ", ".join(f"'trajectory.{n}'" for n in missing) + " (see docs/scenarios.md)")
     for k in ("omega_rad_s", "p_rad_s", "q_rad_s"):
         if k in spec and spec[k] == 0:
             raise ScenarioError(f"'trajectory.{k}' must not be 0")
