@@ -266,14 +266,32 @@ def _history(timeline: str = TIMELINE) -> rrb.VisibleTimeRanges:
 
 
 def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, shadow: bool = False,
-                    timeline: str = TIMELINE) -> rrb.Blueprint:
+                    timeline: str = TIMELINE, frame_xy: np.ndarray | None = None) -> rrb.Blueprint:
     """The 3D twin on the left; the paper's panels on the right (Fig. 6 top to bottom:
     pose against the virtual robot, v1 and Omega1, X1..X3 and rho, V and dV/dt; Fig. 3:
-    the wheels), then the motors and the event log."""
+    the wheels), then the motors and the event log.
+
+    `frame_xy`, shape (N, 2) in m: the floor points the 3D view opens on (the reference
+    path and the robot's start). Without it the viewer frames the scene's bounds, which
+    is the whole floor grid, with the robot a few pixels wide in its middle."""
+    eye = None
+    if frame_xy is not None and len(frame_xy):
+        xy = np.asarray(frame_xy, dtype=float)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        cx, cy = (lo + hi) / 2.0
+        # 0.3 m at least: a robot's length on each side, so a short path is not a close-up
+        half = max(float(np.max(hi - lo)) / 2.0, 0.3)
+        # from the -y side, 55 degrees up: the floor reads as a plan with some depth, and
+        # +x runs left to right as in the paper's figures; 3.4 half-widths away fits the
+        # path in the tall, narrow 3D panel with a margin
+        dist, up = 3.4 * half, math.radians(55.0)
+        eye = rrb.EyeControls3D(position=[cx, cy - dist * math.cos(up), dist * math.sin(up)],
+                                look_target=[cx, cy, 0.0], eye_up=[0.0, 0.0, 1.0])
     scene = rrb.Spatial3DView(
         origin=paths.world, name="twin (3D)",
         overrides={paths.trail_true: _history(timeline), paths.trail_odometry: _history(timeline),
                    paths.disturbance_markers: _history(timeline), paths.shadow_trail: _history(timeline)},
+        eye_controls=eye,
     )
 
     def ts(path: str, name: str) -> rrb.TimeSeriesView:
@@ -418,12 +436,13 @@ class RerunSink:
         self._shadow = "wL_shadow" in sim.log and getattr(sim, "shadow", None) is not None
         #: (timeline, log column, "duration" | "timestamp"): time axes beside sim_time
         self._timelines = tuple(getattr(sim, "timelines", ()))
-        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow))
+        poly, tree = reference_curve(sc.trajectory, sc.duration_s)
+        frame = np.vstack([poly, [[sc.x0_m, sc.y0_m]]])
+        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow, frame_xy=frame))
         rec.log(p.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for group, leaf, _, name, color in self._series():
             rec.log(series_path(group, leaf, p), rr.SeriesLines(names=name, colors=[color]), static=True)
         self._log_floor(sim)
-        poly, tree = reference_curve(sc.trajectory, sc.duration_s)
         self._poly, self._tree = poly, tree
         lift = 0.002  # above the floor quad so the viewer does not z-fight the two
         rec.log(p.reference_path, rr.LineStrips3D([np.column_stack([poly, np.full(len(poly), lift)])],
