@@ -159,3 +159,17 @@ def test_every_example_has_a_check_and_comments():
 @pytest.mark.parametrize("name", sorted(CHECKS))
 def test_example(name, tmp_path, capsys):
     CHECKS[name](tmp_path, capsys)
+
+
+def test_the_readmes_snippet_reads_a_runs_csv_and_recording_back(tmp_path, monkeypatch, capsys):
+    text = (EXAMPLES.parent / "README.md").read_text()
+    (snippet,) = [b for b in text.split("```python\n")[1:] if "RrdReader" in b.split("```")[0]]
+    snippet = snippet.split("```")[0]
+    monkeypatch.chdir(tmp_path)  # the snippet's paths are relative, as the README's commands
+    assert main(["sim", "lissajous", "--duration", "2", "--out", "runs/l", "--rrd", "runs/lissajous.rrd"]) == 0
+    scope: dict = {}
+    exec(compile(snippet, "README.md", "exec"), scope)
+    ts, x2 = scope["ts"], scope["x2"]
+    assert len(ts) == len(x2) == 201
+    np.testing.assert_allclose([t for t, _ in x2], ts["t"], atol=1e-9)
+    np.testing.assert_allclose([v for _, v in x2], ts["X2"], atol=1e-8)  # the CSV keeps 9 significant digits
