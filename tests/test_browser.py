@@ -10,7 +10,9 @@ layout. The checks look for what only a drawn recording has:
 - in the plots, lines in the series' colours running across most of the plot width
   (the legends' dots use the same colours, but in a few narrow columns only).
 
-Software rendering (SwiftShader) takes 10 to 30 s here before the first frame.
+Software rendering (SwiftShader) takes 10 to 30 s here before the first frame. Two fast
+tests beside it need no browser: the checks refuse a loading page, and the recording's
+blueprint carries the eye that frames the 3D view on the reference path.
 """
 
 from __future__ import annotations
@@ -115,6 +117,28 @@ def test_the_checks_reject_a_loading_page_and_an_empty_viewer():
     for k, rgb in enumerate(SERIES_COLOURS.values()):
         legends[200:260, 700 + 20 * k:708 + 20 * k] = rgb
     assert not _ok(drawn(_png(legends)))
+
+
+def test_the_recordings_blueprint_opens_the_3d_view_on_the_path(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from twin.cli import main
+
+    rrd = tmp_path / "l.rrd"
+    assert main(["sim", "lissajous", "--duration", "1", "--rrd", str(rrd)]) == 0
+    reader = RrdReader(rrd)
+    eyes = []
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        rb = chunk.to_record_batch()
+        if "EyeControls3D:look_target" in rb.schema.names:
+            eyes.append({k: rb.column(f"EyeControls3D:{k}").to_pylist()[0][0] for k in ("look_target", "position")})
+    (eye,) = eyes
+    # the Lissajous curve spans x in [-3.75, 0.25], y in [-2, 2], and the robot starts at the origin
+    assert eye["look_target"] == pytest.approx([-1.75, 0.0, 0.0])
+    offset = np.subtract(eye["position"], eye["look_target"])
+    half = 2.0
+    assert 2 * half < np.linalg.norm(offset) < 5 * half  # the whole curve in view, not the whole floor
+    assert offset[2] > 0 and offset[1] < 0  # from above, on the -y side: +x runs left to right
 
 
 @pytest.mark.slow
