@@ -30,7 +30,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = os.environ.get("TWIN_CHROMIUM", "/usr/bin/chromium")
+# Debian's package; playwright's own download (`playwright install`) works too, named here
+CHROMIUM = shutil.which(os.environ.get("TWIN_CHROMIUM", "/usr/bin/chromium")) or os.environ.get(
+    "TWIN_CHROMIUM", "/usr/bin/chromium")
 # Chromium's own flags for a headless run on a machine with no GPU and no network:
 # SwiftShader for WebGL, and none of its background calls home
 CHROMIUM_ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
@@ -48,7 +50,7 @@ def _missing() -> str | None:
         import playwright.sync_api  # noqa: F401
     except ImportError:
         return "playwright is not installed (pip install '.[test]')"
-    if not (Path(CHROMIUM).exists() or shutil.which(CHROMIUM)):
+    if not Path(CHROMIUM).is_file():
         return f"no Chromium at {CHROMIUM} (apt-get install chromium, or set TWIN_CHROMIUM)"
     return None
 
@@ -157,7 +159,8 @@ def test_the_served_viewer_draws_the_3d_twin_and_the_plots(tmp_path):
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 try:
-                    page = browser.new_page(viewport=VIEWPORT)
+                    # light: the theme the colour checks were measured in
+                    page = browser.new_page(viewport=VIEWPORT, color_scheme="light")
                     t0 = time.monotonic()
                     page.goto(url)
                     figures = drawn(page.screenshot())
