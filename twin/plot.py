@@ -58,11 +58,19 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
     ax_xy.plot(c["x_odom"], c["y_odom"], color="tab:orange", lw=0.8, label="robot A, odometry")
     ax_xy.plot(c["x"], c["y"], color="tab:blue", lw=0.9, ls=(0, (4, 3)), label="robot A, true")
     ax_xy.plot(c["x"][:1], c["y"][:1], "ko", ms=4, label="start")
+    xs = np.concatenate([c["x"], c["x_ref"]])
+    ys = np.concatenate([c["y"], c["y_ref"]])
+    mid_x, mid_y = float(np.nanmean([np.nanmin(xs), np.nanmax(xs)])), float(np.nanmean([np.nanmin(ys), np.nanmax(ys)]))
     for d in scenario.disturbances:
         k = min(int(np.searchsorted(t, d.start_s)), n - 1)
-        ax_xy.plot(c["x"][k], c["y"][k], "rx", ms=9, mew=2)
-        ax_xy.annotate(f"{d.kind} {d.start_s:g} s", (c["x"][k], c["y"][k]), textcoords="offset points",
-                       xytext=(6, 6), color="tab:red", fontsize=8)
+        px, py = c["x"][k], c["y"][k]
+        ax_xy.plot(px, py, "rx", ms=9, mew=2)
+        # the label leans towards the middle of the paths, so one near an edge stays inside the panel
+        right, up = px <= mid_x, py <= mid_y
+        ax_xy.annotate(f"{d.kind} at {d.start_s:g} s", (px, py), textcoords="offset points",
+                       xytext=(8 if right else -8, 8 if up else -8), ha="left" if right else "right",
+                       va="bottom" if up else "top", color="tab:red", fontsize=8,
+                       bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.8})
     ax_xy.set_aspect("equal", adjustable="datalim")
     lo = np.floor(min(np.nanmin(c["x"]), np.nanmin(c["x_ref"])) / 0.25) * 0.25
     hi = np.ceil(max(np.nanmax(c["x"]), np.nanmax(c["x_ref"])) / 0.25) * 0.25
@@ -75,7 +83,7 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
     ax_xy.set_xlabel("x (m)")
     ax_xy.set_ylabel("y (m)")
     ax_xy.set_title(f"{metrics['scenario']}: paths (grid 0.25 m)")
-    ax_xy.legend(loc="best", fontsize=8)
+    ax_xy.legend(loc="upper center", bbox_to_anchor=(0.5, -0.06), ncol=2, fontsize=8, frameon=False)
 
     ax_err.plot(t, 1e3 * c["X2"], color="tab:red", lw=1.0, label="lateral error X2")
     ax_err.plot(t, 1e3 * c["path_error"], color="0.4", lw=0.8, label="path error")
@@ -83,10 +91,21 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
     ax_err.set_ylabel("mm")
     final = metrics.get("lateral_error_final_m")
     title = "tracking error" + (f" (final abs X2 {final * 1e3:.2f} mm)" if final is not None else "")
-    ax_err.set_title(title)
-    ax_err.legend(loc="upper right", fontsize=8)
+    # the converged part, not the transient, sets the scale: three times the largest abs X2
+    # of the run's second half, 5 mm at least, and no more than the whole error needs; what
+    # that cuts off is said on the panel
     span = np.nanmax(np.abs(1e3 * c["X2"][t >= t[-1] * 0.5])) if n > 1 else 1.0
-    ax_err.set_ylim(-max(3 * span, 5.0), max(3 * span, 5.0))  # the converged part, not the transient, sets the scale
+    err_mm = np.abs(1e3 * np.concatenate([c["X2"], c["path_error"]]))
+    peak = float(np.nanmax(err_mm)) if n else 0.0
+    lim = max(3 * span, 5.0)
+    if peak > 0:
+        lim = min(lim, 1.1 * peak)
+    ax_err.set_ylim(-lim, lim)
+    if peak > lim:
+        k = int(np.nanargmax(np.maximum(np.abs(c["X2"]), np.abs(c["path_error"]))))
+        title += f"\nscale cut at \u00b1{lim:.3g} mm: peak {peak:.4g} mm at {t[k]:.3g} s"
+    ax_err.set_title(title)
+    ax_err.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
 
     # v1 and Omega1 differ tenfold in scale: one axis each, as the paper's two plots
     ax_om = ax_cmd.twinx()
@@ -97,16 +116,28 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
     ax_cmd.set_ylabel("v1 (m/s)", color="tab:blue")
     ax_om.set_ylabel("Omega1 (rad/s)", color="tab:orange")
     ax_cmd.set_title("controller outputs")
-    ax_cmd.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8, ncol=2)
+    # outside, right of the Omega1 axis: inside, any corner covers a transient of some run
+    ax_cmd.legend(lines, [ln.get_label() for ln in lines], loc="upper left", bbox_to_anchor=(1.12, 1.0),
+                  fontsize=8, frameon=False)
 
-    ax_w.plot(t, c["wL_cmd"], color="tab:blue", lw=0.8, ls="--", label="left, commanded")
-    ax_w.plot(t, c["wL_meas"], color="tab:blue", lw=1.0, label="left, measured")
-    ax_w.plot(t, c["wR_cmd"], color="tab:orange", lw=0.8, ls="--", label="right, commanded")
-    ax_w.plot(t, c["wR_meas"], color="tab:orange", lw=1.0, label="right, measured")
+    # The firmware's estimate is a count difference over one tick: it dithers between two
+    # levels one count apart (2 pi / cpr * rate, 0.2 rad/s here), which drawn as a line is a
+    # solid band. It is drawn faint, with its mean over 0.1 s (a wheel PID time constant is
+    # 0.7 s) on top.
+    dt = float(np.median(np.diff(t))) if n > 1 else 0.01
+    win = max(1, round(0.1 / dt))
+    for side, colour in (("L", "tab:blue"), ("R", "tab:orange")):
+        name = "left" if side == "L" else "right"
+        meas = c[f"w{side}_meas"]
+        ax_w.plot(t, c[f"w{side}_cmd"], color=colour, lw=0.8, ls="--", label=f"{name}, commanded")
+        ax_w.plot(t, meas, color=colour, lw=0.4, alpha=0.25, label=f"{name}, measured (each period)")
+        if n >= win:
+            mean = np.convolve(meas, np.ones(win) / win, mode="valid")
+            ax_w.plot(t[win - 1:], mean, color=colour, lw=1.1, label=f"{name}, measured ({win * dt:.2g} s mean)")
     ax_w.set_ylabel("rad/s")
     ax_w.set_xlabel("time (s)")
     ax_w.set_title("wheel speeds")
-    ax_w.legend(loc="upper right", fontsize=8, ncol=2)
+    ax_w.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     for ax in (ax_err, ax_cmd, ax_w):
         ax.grid(True, color="0.9")
         for d in scenario.disturbances:
