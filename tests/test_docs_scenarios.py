@@ -20,7 +20,8 @@ import pytest
 from controllers.trajectories import TRAJECTORIES
 from twin.disturbances import DISTURBANCES, Disturbance
 from twin.errors import ScenarioError
-from twin.firmware import FirmwareConfig
+from twin.firmwares import FirmwareSpec, resolve_config
+from twin.firmwares import kind as firmware_kind
 from twin.model import load_robot
 from twin.scenario import _SECTIONS, _TOP, from_dict
 
@@ -76,16 +77,14 @@ def _effective_defaults() -> dict[str, dict[str, object]]:
     sc = from_dict({"trajectory": {"kind": "line"}})
     robot = load_robot(sc.model)
     num = robot.numerics
-    fw = FirmwareConfig(encoder_cpr=robot.encoder_cpr, rate_hz=num["firmware_rate_hz"],
-                        supply_voltage_v=num["supply_voltage_v"])
+    fw = resolve_config(FirmwareSpec(), num)
     return {
         "Top level": {"duration_s": sc.duration_s, "model": sc.model, "seed": sc.seed},
         "[initial_pose]": {"x_m": sc.x0_m, "y_m": sc.y0_m, "theta_rad": sc.theta0_rad},
         "[controller]": {"K1": sc.K1, "K2": sc.K2, "steering_hold": sc.steering_hold,
                          "pose_source": sc.pose_source},
-        # None in the Scenario means "the firmware's or the model's": those are the defaults
-        "[firmware]": {"kp": fw.kp, "ki": fw.ki, "kd": fw.kd, "rate_hz": num["firmware_rate_hz"],
-                       "watchdog_s": num["watchdog_s"]},
+        # what the default firmware kind runs with: the model's numerics, then its config's
+        "[firmware]": {"kind": sc.firmware.kind, **{f.name: getattr(fw, f.name) for f in fields(fw)}},
         "[timing]": {"physics_timestep_s": float(robot.model.opt.timestep),
                      "control_rate_hz": num["control_rate_hz"]},
     }
@@ -99,6 +98,9 @@ def _code_keys() -> dict[str, dict[str, object]]:
     out["Top level"]["include"] = None  # read by load_raw, before from_dict sees the file
     for section in _SECTIONS:
         assert set(_SECTIONS[section]) == set(out[f"[{section}]"]), section
+    rab = resolve_config(FirmwareSpec("ros_arduino_bridge"), load_robot("scene").numerics)
+    assert firmware_kind("ros_arduino_bridge").config is type(rab)
+    out["firmware: ros_arduino_bridge"] = {f.name: getattr(rab, f.name) for f in fields(rab)}
     out["[trajectory]"] = {"kind": REQUIRED}
     for kind, cls in TRAJECTORIES.items():
         params = inspect.signature(cls).parameters
