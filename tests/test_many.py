@@ -28,21 +28,37 @@ def test_one_robot_of_a_batch_is_twin_sim():
         assert batch.metrics[1][key] == pytest.approx(other.metrics[key], abs=1e-12)
 
 
-def test_model_perturbations_reach_each_robot():
+def test_model_perturbations_reach_each_robot_in_their_direction():
     sc = load_scenario("circle", ["duration_s=8.0"])
-    res = BatchRun(sc, {"chassis_mass_kg": [1.12, 4.0, 1.12, 1.12, 1.12],
+    res = BatchRun(sc, {"chassis_mass_kg": [1.1, 4.0, 1.1, 1.1, 1.1],
                         "wheel_friction": [1.0, 1.0, 0.005, 1.0, 1.0],
                         "motor_resistance_ohm": [4.045, 4.045, 4.045, 8.0, 4.045],
                         "encoder_cpr": [6400, 6400, 6400, 6400, 500]}).run()
-    xy = np.column_stack([res.log["x"][-1], res.log["y"][-1]])
-    # the physics is deterministic, so a micron apart is a different robot
-    gaps = np.hypot(*(xy[1:] - xy[0]).T)
-    assert np.all(gaps > 1e-6), gaps
-    same = BatchRun(sc, {"chassis_mass_kg": [1.12, 1.12]}).run()
+    log, m = res.log, res.metrics
+    early = log["t"][:, 0] < 2.0
+    amps = np.mean(np.abs(log["current_L"][early]), axis=0)
+    # measured: 0.0262 A nominal, 0.0307 A at 4 kg: a heavier chassis takes more current to
+    # accelerate (a 10 % margin on the 17 % seen)
+    assert amps[1] > 1.1 * amps[0], amps
+    # measured: 0.40 m of odometry drift on ice against 0.26 mm: wheels that slip lie
+    assert m[2]["odometry_drift_final_m"] > 100 * m[0]["odometry_drift_final_m"]
+    # measured: peak current 0.036 A at 8 ohm against 0.060 A: twice the resistance, less current
+    peak = np.max(np.abs(log["current_L"]), axis=0)
+    assert peak[3] < 0.75 * peak[0], peak
+    same = BatchRun(sc, {"chassis_mass_kg": [1.1, 1.1]}).run()
     assert np.array_equal(same.log["x"][:, 0], same.log["x"][:, 1])
-    coarse = res.log["wL_meas"][:, 4]
+    coarse = log["wL_meas"][:, 4]
     step = 2 * np.pi / 500 * 200  # one count per 5 ms tick
     assert np.allclose(np.round(coarse / step), coarse / step)  # measured speed in whole counts
+
+
+def test_sweep_takes_the_lissajous_with_its_block(capsys):
+    r = _run_json(capsys, ["sweep", "lissajous", "--duration", "74", "--vary", "wheel_friction=0.5:1.0",
+                           "--samples", "2", "--chunk", "2", "--json"])
+    names = r["metric_names"]
+    assert "disturbances.0.peak_path_error_m" in names and "disturbances.0.recovered_after_s" in names
+    peak = r["metrics"]["disturbances.0.peak_path_error_m"]
+    assert peak["median"] is not None and peak["median"] > 0.01  # the hand deviates every robot
 
 
 def _run_json(capsys, argv):

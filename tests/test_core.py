@@ -1,0 +1,163 @@
+"""The run core: one firmware, plant and step for one robot or many; a house without circles."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from twin.batch import BatchRun
+from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
+from twin.scenario import BUILTIN, load_scenario
+from twin.sim import Simulation
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("controllers", "twin", "hil")
+
+# long enough for each built-in's disturbances to start, act and end (the Lissajous
+# block is at 70 s for 1.5 s)
+DURATIONS = {"lissajous": 74.0, "hypotrochoid": 12.0, "circle": 6.0, "figure_eight": 6.0, "line": 4.0,
+             "shove": 6.0}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+def _imports(path: Path, name: str) -> set[str]:
+    """Every project module this file imports, anywhere in it: the top, functions, and
+    `if TYPE_CHECKING:` blocks alike (a type-checking circle is still a circle)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.add(mod)
+            out |= {f"{mod}.{a.name}" for a in node.names}  # `from . import dspic` names a module
+    return {m for m in out if m.split(".")[0] in PACKAGES}
+
+
+def _graph() -> dict[str, set[str]]:
+    files = {_module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+    return {name: {m for m in _imports(path, name) if m in files and m != name} for name, path in files.items()}
+
+
+def test_no_import_cycles_type_checking_imports_included():
+    graph = _graph()
+    assert "twin.sim" in graph and "hil.host" in graph
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                cycles.append([*stack[stack.index(nxt):], nxt])
+            elif nxt not in state:
+                visit(nxt, [*stack, nxt])
+        state[node] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [n])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_layers_import_one_way():
+    graph = _graph()
+    for name, deps in graph.items():
+        top = name.split(".")[0]
+        for d in deps:
+            if top == "controllers":
+                assert d.startswith("controllers"), (name, d)
+            if top == "twin":
+                assert not d.startswith("hil"), (name, d)
+    assert not {d for d in graph["hil.protocol"] if not d.startswith("hil.protocol")}
+
+
+def test_importing_the_sim_loads_nothing_of_hil_nor_rerun():
+    probe = "import sys, twin.sim, twin.batch, twin.cli; print(sorted(m for m in sys.modules " \
+            "if m.split('.')[0] in ('hil', 'rerun', 'matplotlib', 'cma')))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_one_robot_of_a_batch_is_twin_sim_for_every_builtin(name):
+    sc = load_scenario(name, [f"duration_s={DURATIONS[name]}"])
+    single = Simulation(sc).run()
+    batch = BatchRun(sc, {"K1": [sc.K1, 2 * sc.K1]}).run()
+    for col, v in single.log.items():
+        if np.all(np.isnan(v)):
+            continue
+        # measured on this machine: at most 1.3e-14 (numpy's arctan2 against math.atan2
+        # in the true heading); 1e-12 leaves room for another libm
+        assert np.allclose(batch.log[col][:, 0], v, rtol=0, atol=1e-12, equal_nan=True), col
+    for key in ("lateral_error_final_m", "path_error_mean_last_20s_m", "max_wheel_speed_rad_s"):
+        assert batch.metrics[0][key] == pytest.approx(single.metrics[key], abs=1e-12), key
+    assert len(batch.metrics[0]["disturbances"]) == len(sc.disturbances)
+    for a, b in zip(batch.metrics[0]["disturbances"], single.metrics["disturbances"], strict=True):
+        assert a["peak_path_error_m"] == pytest.approx(b["peak_path_error_m"], abs=1e-12)
+        assert a["recovered_after_s"] == pytest.approx(b["recovered_after_s"], abs=1e-9)
+    # the other robot's law is another law
+    assert not np.allclose(batch.log["x"][:, 1], single.log["x"])
+
+
+def test_the_batch_firmware_watchdog_and_saturation_are_the_single_firmwares():
+    """Three robots fed what three single firmwares are fed: commands that stop (the
+    watchdog trips and latches), a setpoint the duty cannot reach (saturation), one robot
+    at rest; every flag and duty tick for tick."""
+    cfg = DsPicConfig(watchdog_s=0.2, rate_hz=200.0)
+    many = DsPicFirmware(cfg, n=3)
+    one = [DsPicFirmware(cfg) for _ in range(3)]
+    rng = np.random.default_rng(3)
+    counts = np.zeros((3, 2), dtype=np.int64)
+    setpoints = np.array([[2.0, 2.0], [9.0, -9.0], [0.0, 0.0]])
+    tripped_seen = sat_seen = False
+    for k in range(200):
+        t = k / 200.0
+        if t < 0.5 or t > 0.9:  # the host goes quiet between 0.5 s and 0.9 s
+            arm = t > 0.9 and k % 50 == 0  # after the gap, only some commands re-arm
+            many.command(setpoints[:, 0], setpoints[:, 1], now_s=t, arm=arm or t < 0.5)
+            for i, f in enumerate(one):
+                f.command(float(setpoints[i, 0]), float(setpoints[i, 1]), now_s=t, arm=arm or t < 0.5)
+        counts += rng.integers(0, 6, size=(3, 2))
+        dl, dr = many.tick(counts[:, 0].copy(), counts[:, 1].copy(), now_s=t)
+        for i, f in enumerate(one):
+            sl, sr = f.tick(int(counts[i, 0]), int(counts[i, 1]), now_s=t)
+            assert (dl[i], dr[i]) == (sl, sr), (k, i)
+            assert many.armed[i] == f.armed and many.watchdog_tripped[i] == f.watchdog_tripped, (k, i)
+            assert (many.saturated[0][i], many.saturated[1][i]) == tuple(f.saturated), (k, i)
+        tripped_seen |= bool(many.watchdog_tripped.any())
+        sat_seen |= bool(np.any(many.saturated[0]))
+    assert tripped_seen and sat_seen  # the test exercised both
+
+
+def test_ros_arduino_bridge_runs_in_sim_and_batch_alike():
+    sc = load_scenario("hypotrochoid", ["firmware.kind='ros_arduino_bridge'", "timing.control_rate_hz=10",
+                                        "duration_s=20"])
+    single = Simulation(sc).run()
+    assert single.metrics["firmware"] == "ros_arduino_bridge" and single.metrics["gains"]["ko"] == 50
+    batch = BatchRun(sc, {"kp": [20, 40]}).run()
+    for col in ("x", "y", "wL_meas", "duty_L", "wR_cmd"):
+        assert np.array_equal(batch.log[col][:, 0], single.log[col]), col
+    # the measured speeds come in whole ticks per 33 ms frame of the model's 6400 counts
+    step = 2 * np.pi / 6400 / 0.033
+    w = single.log["wL_meas"]
+    assert np.allclose(np.round(w / step), w / step)
+    assert single.metrics["lateral_error_mean_last_20s_m"] < 0.2
