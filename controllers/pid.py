@@ -52,6 +52,9 @@ class PIDParams:
             raise ValueError(f"PID needs u_min < u_max, got {self.u_min} and {self.u_max}")
 
 
+_new = tuple.__new__  # a NamedTuple without its keyword-parsing __new__: a third of the call
+
+
 class PIDState(NamedTuple):
     integral: float = 0.0
     derivative: float = 0.0
@@ -61,7 +64,7 @@ class PIDState(NamedTuple):
 def pid_step(error, state: PIDState, p: PIDParams):
     """One PID update. Returns (u, new_state); u is saturated to [u_min, u_max]."""
     if type(error) is float:
-        return _pid_step_float(error, state, p)
+        return pid_step_float(error, state, p)
     if np.any(p.kd > 0.0):
         tf = p.kd / (np.maximum(p.kp, 1e-12) * p.derivative_filter_n)
         d = (tf * state.derivative + p.kd * (error - state.prev_error)) / (tf + p.dt_s)
@@ -88,7 +91,7 @@ def pid_step(error, state: PIDState, p: PIDParams):
     return u, PIDState(integral, d, error)
 
 
-def _pid_step_float(error: float, state: PIDState, p: PIDParams) -> tuple[float, PIDState]:
+def pid_step_float(error: float, state: PIDState, p: PIDParams) -> tuple[float, PIDState]:
     """pid_step for one wheel: the same operations in the same order (so the same
     result to the last bit), without the scalar-or-array dispatch. The firmware runs it
     twice a tick, 60 000 times a 150 s run."""
@@ -109,4 +112,4 @@ def _pid_step_float(error: float, state: PIDState, p: PIDParams) -> tuple[float,
         integral = i_next
     u = p.kp * error + integral + d
     u = p.u_min if u < p.u_min else p.u_max if u > p.u_max else u
-    return u, PIDState(integral, d, error)
+    return u, _new(PIDState, (integral, d, error))

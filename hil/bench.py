@@ -7,7 +7,11 @@ max), all in this one process so they are ratios taken side by side:
 1. `raw`: the scene of the scenario, its timestep and simulated duration, stepped by
    `mj_step` alone (one call, `nstep` = every step of the run) under constant controls:
    the physics limit for this model on this machine.
-2. `sim`: `twin sim` of the scenario in process, no sinks: firmware, law, metrics.
+2. `replay`: bare `mj_step` replaying the controls the sim itself applied, tick by tick
+   (one call per firmware tick, `nstep` physics steps each): the physics work the sim
+   really does, with the least Python a loop can have. `sim / replay` is the cost of the
+   run core on top of its own physics.
+2b. `sim`: `twin sim` of the scenario in process, no sinks: firmware, law, metrics.
 3. `sim+rrd`: the same with Rerun logging to a file.
 4. `hil`: `twin hil` against `twin emulate` over a pseudo-terminal at 1 kHz telemetry
    (and a 1 kHz firmware, since telemetry follows PID ticks), real time: the
@@ -74,6 +78,48 @@ def time_raw(duration_s: float | None, reps: int) -> tuple[list[float], dict[str
     return out, {"timestep_s": float(m.opt.timestep), "steps": n, "duration_s": sc.duration_s}
 
 
+def _recorded_controls(duration_s: float | None) -> tuple[np.ndarray, Any, int]:
+    """The volts the sim applied at each firmware tick (both wheels), recorded by
+    wrapping its firmware's tick: (ticks, 2) array, the robot, physics steps a tick."""
+    from twin.sim import Simulation
+
+    sim = Simulation(_scenario(duration_s))
+    fw, supply = sim.firmware, sim.plant.supply_v
+    inner = fw.tick
+    volts: list[tuple[float, float]] = []
+
+    def tick(cl, cr, *, now_s):
+        dl, dr = inner(cl, cr, now_s=now_s)
+        volts.append((dl * supply, dr * supply))
+        return dl, dr
+
+    fw.tick = tick
+    sim.run()
+    # the first is the power-up sample in Plant.reset, before any physics
+    return np.array(volts[1:]), sim.robot, sim.plant.steps_per_tick
+
+
+def time_replay(duration_s: float | None, reps: int) -> list[float]:
+    """mj_step replaying the sim's own recorded controls, one call per firmware tick."""
+    volts, robot, nstep = _recorded_controls(duration_s)
+    sc = _scenario(duration_s)
+    m, d = robot.model, robot.data
+    al, ar = robot.left.actuator, robot.right.actuator
+    rows = volts.tolist()
+    out = []
+    for i in range(reps + 1):
+        robot.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+        ctrl, step = d.ctrl, mujoco.mj_step
+        t = time.perf_counter()
+        for vl, vr in rows:
+            ctrl[al] = vl
+            ctrl[ar] = vr
+            step(m, d, nstep=nstep)
+        if i:
+            out.append(time.perf_counter() - t)
+    return out
+
+
 def time_sim(duration_s: float | None, reps: int, *, rrd: bool) -> list[float]:
     from twin.sim import Simulation
 
@@ -92,7 +138,7 @@ def time_sim(duration_s: float | None, reps: int, *, rrd: bool) -> list[float]:
     return out
 
 
-def time_batch(n: int, duration_s: float, reps: int) -> tuple[list[float], list[float]]:
+def time_batch(n: int, duration_s: float, reps: int, *, scenario=None) -> tuple[list[float], list[float]]:
     """n robots of the scenario for duration_s: `twin.batch.BatchRun` whole (firmware,
     law, metrics), and `mujoco.batch` alone stepping the same robots under constant
     controls. Wall times, each after a warm-up."""
@@ -100,7 +146,7 @@ def time_batch(n: int, duration_s: float, reps: int) -> tuple[list[float], list[
 
     from twin.batch import BatchRun
 
-    sc = _scenario(duration_s)
+    sc = scenario if scenario is not None else _scenario(duration_s)
     twin_runs, raw_runs = [], []
     for i in range(reps + 1):
         t = time.perf_counter()
@@ -186,6 +232,8 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     say = progress or (lambda _msg: None)
     say("raw MuJoCo stepping")
     raw, info = time_raw(duration, reps)
+    say("replaying the sim's own controls")
+    replay = time_replay(duration, reps)
     say("twin sim")
     sim = time_sim(duration, reps, rrd=False)
     say("twin sim with a .rrd file")
@@ -195,6 +243,12 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     say("64 robots in one batch")
     batch_n, batch_duration = 64, (2.0 if quick else 10.0)
     batch, batch_raw = time_batch(batch_n, batch_duration, reps)
+    say("64 robots of the Lissajous with its block, in one batch")
+    from twin.scenario import load_scenario
+
+    # the hand on the right wheel moved from 70 s to 1 s, so a short run holds it
+    dist_sc = load_scenario("lissajous", [f"duration_s={batch_duration!r}", "disturbances.0.start_s=1.0"])
+    batch_dist, _ = time_batch(batch_n, batch_duration, reps, scenario=dist_sc)
     say("peak memory")
     rss = peak_rss_mb(rrd=False, duration_s=duration)
     rss_rrd = peak_rss_mb(rrd=True, duration_s=duration)
@@ -203,11 +257,13 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     from twin.model import load_robot
 
     num = load_robot("scene").numerics
-    raw_s, sim_s, rrd_s = (statistics.median(x) for x in (raw, sim, rrd))
+    raw_s, sim_s, rrd_s, replay_s = (statistics.median(x) for x in (raw, sim, rrd, replay))
     return {
         "raw_s": raw_s,
+        "replay_s": replay_s,
         "sim_s": sim_s,
         "sim_over_raw": sim_s / raw_s,
+        "sim_over_replay": sim_s / replay_s,
         "real_time_factor": info["duration_s"] / sim_s,
         "rrd_s": rrd_s,
         "rrd_overhead": rrd_s / sim_s - 1.0,
@@ -218,9 +274,12 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
         "peak_rss_rrd_mb": rss_rrd,
         "batch_robot_s_per_s": batch_n * batch_duration / statistics.median(batch),
         "batch_over_raw": statistics.median(batch_raw) / statistics.median(batch),
-        "details": {"raw": _stats(raw), "sim": _stats(sim), "rrd": _stats(rrd), "hil": hil,
-                    "batch": {**_stats(batch), "robots": batch_n, "simulated_s": batch_duration},
-                    "batch_raw": _stats(batch_raw)},
+        "batch_disturbed_robot_s_per_s": batch_n * batch_duration / statistics.median(batch_dist),
+        "details": {"raw": _stats(raw), "replay": _stats(replay), "sim": _stats(sim), "rrd": _stats(rrd),
+                    "hil": hil, "batch": {**_stats(batch), "robots": batch_n, "simulated_s": batch_duration},
+                    "batch_raw": _stats(batch_raw),
+                    "batch_disturbed": {**_stats(batch_dist), "robots": batch_n, "simulated_s": batch_duration,
+                                        "scenario": "lissajous, the wheel block from 1 s for 1.5 s"}},
         "scenario": SCENARIO,
         "quick": quick,
         "simulated_s": info["duration_s"],
@@ -232,35 +291,54 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     }
 
 
-TARGETS = {"batch_over_raw": 0.8, "sim_over_raw": 1.3, "rrd_overhead": 0.20, "hil_latency_p99_ms": 1.0,
-           "hil_frames_lost": 0, "peak_rss_mb": 150.0, "peak_rss_rrd_mb": 300.0}
+#: figure -> (rule, bound): what each figure should be on this kind of machine
+TARGETS = {"sim_over_raw": ("<=", 1.3), "sim_over_replay": ("<=", 1.15), "rrd_overhead": ("<=", 0.20),
+           "hil_latency_p99_ms": ("<=", 1.0), "hil_frames_lost": ("<=", 0), "batch_over_raw": (">=", 0.85),
+           "peak_rss_mb": ("<=", 150.0), "peak_rss_rrd_mb": ("<=", 300.0)}
+
+
+def verdicts(f: dict[str, Any]) -> dict[str, bool]:
+    """Each target met or not."""
+    return {k: (f[k] <= bound if rule == "<=" else f[k] >= bound) for k, (rule, bound) in TARGETS.items()}
 
 
 def format_table(f: dict[str, Any]) -> str:
     d = f["details"]
     m = f["machine"]
+    ok = verdicts(f)
 
     def rng(k):
         return f"{d[k]['median']:.3f} s [{d[k]['min']:.3f}, {d[k]['max']:.3f}]"
 
+    def v(*keys):
+        return "met" if all(ok[k] for k in keys) else "MISSED"
+
     rows = [
-        ("raw: mj_step alone", rng("raw"), ""),
-        ("sim: twin sim, no sinks", rng("sim"), f"sim / raw = {f['sim_over_raw']:.2f} (target <= 1.3); "
-                                                 f"{f['real_time_factor']:.0f}x real time"),
-        ("sim+rrd: with a .rrd file", rng("rrd"), f"overhead {100 * f['rrd_overhead']:.1f} % (target <= 20 %)"),
+        ("figure", "measured (median [min, max])", "against its target", "verdict"),
+        ("raw: mj_step alone", rng("raw"), "", ""),
+        ("replay: the sim's controls, mj_step", rng("replay"), "", ""),
+        ("sim: twin sim, no sinks", rng("sim"), f"sim / raw = {f['sim_over_raw']:.2f} (<= 1.3); sim / replay = "
+                                                 f"{f['sim_over_replay']:.2f} (<= 1.15); "
+                                                 f"{f['real_time_factor']:.0f}x real time",
+         v("sim_over_raw", "sim_over_replay")),
+        ("sim+rrd: with a .rrd file", rng("rrd"), f"overhead {100 * f['rrd_overhead']:.1f} % (<= 20 %)",
+         v("rrd_overhead")),
         ("hil: 1 kHz telemetry over a pty", f"median {f['hil_latency_median_ms']:.3f} ms, "
                                             f"p99 {f['hil_latency_p99_ms']:.3f} ms",
-         f"{f['hil_frames_lost']} frames lost (target: p99 <= 1 ms, 0 lost)"),
+         f"{f['hil_frames_lost']} frames lost (p99 <= 1 ms, 0 lost)", v("hil_latency_p99_ms", "hil_frames_lost")),
         ("batch: 64 robots, twin.batch", f"{f['batch_robot_s_per_s']:.0f} robot-s per s",
-         f"{f['batch_over_raw']:.2f} of mujoco.batch alone (target >= 0.8)"),
-        ("peak RSS, sim", f"{f['peak_rss_mb']:.0f} MB", "target <= 150 MB"),
-        ("peak RSS, sim+rrd", f"{f['peak_rss_rrd_mb']:.0f} MB", "target <= 300 MB"),
+         f"{f['batch_over_raw']:.2f} of mujoco.batch alone (>= 0.85)", v("batch_over_raw")),
+        ("batch: 64 robots, Lissajous with its block", f"{f['batch_disturbed_robot_s_per_s']:.0f} robot-s per s",
+         "", ""),
+        ("peak RSS, sim", f"{f['peak_rss_mb']:.0f} MB", "<= 150 MB", v("peak_rss_mb")),
+        ("peak RSS, sim+rrd", f"{f['peak_rss_rrd_mb']:.0f} MB", "<= 300 MB", v("peak_rss_rrd_mb")),
     ]
     head = (f"twin bench: {f['scenario']}, {f['simulated_s']:g} s simulated, timestep {f['timestep_s'] * 1e3:g} ms; "
             f"{m['cpu']}, {m['cores']} cores; mujoco {m['mujoco']}, numpy {m['numpy']}, rerun-sdk {m['rerun_sdk']}")
-    w0 = max(len(r[0]) for r in rows)
-    w1 = max(len(r[1]) for r in rows)
-    return "\n".join([head] + [f"  {a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows])
+    if f["quick"]:
+        head += "\n  quick mode: 10 s runs, indicative only; the targets are for the full run"
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    return "\n".join([head] + [f"  {a:<{w[0]}}  {b:<{w[1]}}  {c:<{w[2]}}  {e}" for a, b, c, e in rows])
 
 
 def to_json(f: dict[str, Any]) -> str:

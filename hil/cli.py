@@ -122,6 +122,7 @@ def register(sub) -> None:
     b.add_argument("--quick", action="store_true", help="a short version (10 s simulated, 2 s of HIL) for CI")
     b.add_argument("--json", action="store_true", help="print every figure as JSON")
     b.add_argument("--out", metavar="FILE", help="also write the JSON figures to FILE")
+    b.add_argument("--check", action="store_true", help="exit 1 when a figure misses its target")
     b.set_defaults(func=cmd_bench)
 
     r = sub.add_parser("replay", help="rebuild a recorded HIL session's log, metrics and Rerun recording")
@@ -288,7 +289,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from twin.outputs import atomic_write
 
-    from .bench import format_table, run_bench, to_json
+    from .bench import format_table, run_bench, to_json, verdicts
 
     out = Path(args.out) if args.out else None
     if out is not None and (out.is_dir() or not out.parent.exists()):
@@ -297,4 +298,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if out is not None:
         atomic_write(out, lambda f: f.write(to_json(figures) + "\n"))
     print(to_json(figures) if args.json else format_table(figures))
+    missed = [k for k, ok in verdicts(figures).items() if not ok]
+    if args.check and missed:
+        print(f"twin: bench targets missed: {', '.join(missed)}", file=sys.stderr)
+        return 1
     return 0

@@ -21,12 +21,13 @@ def test_bench_quick_prints_every_figure(tmp_path):
     assert r.returncode == 0, r.stderr
     f = json.loads(r.stdout)
     assert json.loads(out.read_text()) == f
-    for key in ("raw_s", "sim_s", "sim_over_raw", "real_time_factor", "rrd_s", "hil_latency_median_ms",
-                "hil_latency_p99_ms", "peak_rss_mb", "peak_rss_rrd_mb", "batch_robot_s_per_s", "batch_over_raw"):
+    for key in ("raw_s", "replay_s", "sim_s", "sim_over_raw", "sim_over_replay", "real_time_factor", "rrd_s",
+                "hil_latency_median_ms", "hil_latency_p99_ms", "peak_rss_mb", "peak_rss_rrd_mb",
+                "batch_robot_s_per_s", "batch_over_raw", "batch_disturbed_robot_s_per_s"):
         assert isinstance(f[key], float) and f[key] > 0, key
     assert isinstance(f["rrd_overhead"], float) and f["rrd_overhead"] > -1.0  # a fraction
     assert isinstance(f["hil_frames_lost"], int) and f["hil_frames_lost"] >= 0
-    for k in ("raw", "sim", "rrd", "batch", "batch_raw"):
+    for k in ("raw", "replay", "sim", "rrd", "batch", "batch_raw", "batch_disturbed"):
         d = f["details"][k]
         assert d["min"] <= d["median"] <= d["max"] and d["n"] >= 5
     assert f["details"]["hil"]["latency_ms"]["median"] <= f["details"]["hil"]["latency_ms"]["p99"]

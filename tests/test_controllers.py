@@ -196,3 +196,21 @@ def test_pid_float_path_matches_the_array_path():
             u_f, s_f = pid_step(float(e), s_f, p)
             u_a, s_a = pid_step(np.array([e]), s_a, p)
             assert u_f == u_a[0] and s_f.integral == s_a.integral[0] and s_f.derivative == s_a.derivative[0]
+
+
+def test_the_float_tracking_step_is_the_blocks_to_the_bit():
+    from controllers.lyapunov import LawState, LyapunovParams
+    from controllers.trajectories import RefSample
+    from controllers.tracking import TrackingParams, TrackingState, tracking_step_blocks, tracking_step_float
+
+    rng = np.random.default_rng(7)
+    p = TrackingParams(wheel_radius_m=0.0505, track_m=0.182, wheel_speed_max_rad_s=9.9, law=LyapunovParams())
+    for _ in range(2000):
+        ref = RefSample(*(float(v) for v in rng.normal(0, [1, 1, 3, 0.4, 2])))
+        st = TrackingState(*(float(v) for v in rng.normal(0, [1, 1, 5])), LawState(float(rng.normal())))
+        # small increments, and zero ones (the series branch of the chord)
+        dl, dr = (float(v) for v in rng.normal(0, 0.05, 2) * rng.integers(0, 2))
+        override = None if rng.random() < 0.5 else tuple(float(v) for v in rng.normal(0, 1, 3))
+        a = tracking_step_float(ref, dl, dr, st, p, override)
+        b = tracking_step_blocks(ref, dl, dr, st, p, override)
+        assert a == b, (ref, st, dl, dr)

@@ -161,3 +161,29 @@ def test_ros_arduino_bridge_runs_in_sim_and_batch_alike():
     w = single.log["wL_meas"]
     assert np.allclose(np.round(w / step), w / step)
     assert single.metrics["lateral_error_mean_last_20s_m"] < 0.2
+
+
+def test_every_record_field_comes_from_its_source_by_name():
+    """control_step builds its Record by position (speed); this holds each field to what
+    it must carry, so a reordered field fails here instead of misaligning a log."""
+    from controllers.trajectories import RefSample
+    from twin.config import resolve
+    from twin.model import load_robot
+    from twin.record import COLUMNS
+    from twin.step import ControlState, Observation, control_step
+
+    sc = load_scenario("line")
+    params = resolve(sc, load_robot(sc.model)).control_params()
+    obs = Observation(*(1000.0 + i for i in range(len(Observation._fields))))
+    ref = RefSample(0.3, 0.2, 0.1, 0.25, 0.05)
+    rec, st = control_step(4.5, ref, 130, 170, obs, ControlState.start(0.01, 0.02, 0.03), params)
+    assert rec._fields == COLUMNS
+    assert (rec.t, rec.x_ref, rec.y_ref, rec.theta_ref) == (4.5, 0.3, 0.2, 0.1)
+    for name in Observation._fields:  # the robot side's readings, each under its own name
+        assert getattr(rec, name) == getattr(obs, name), name
+    assert (rec.x_odom, rec.y_odom, rec.theta_odom) == (st.tracking.x, st.tracking.y, st.tracking.theta)
+    law = st.tracking.law
+    assert rec.omega1 == law.omega1_last and rec.wheel_scale == 1.0
+    assert rec.wL_cmd < rec.wR_cmd  # the reference is to the left: turn left
+    assert all(np.isnan(getattr(rec, c)) for c in ("X1", "X2", "X3", "rho", "path_error"))
+    assert np.isfinite([rec.X1_ctrl, rec.X2_ctrl, rec.X3_ctrl, rec.V, rec.Vdot, rec.v1_raw, rec.v1]).all()

@@ -312,6 +312,21 @@ class Plant:
         self._yaw_prev = yaw
         return xt, yt, self._theta
 
+    def readings(self) -> tuple[Any, ...]:
+        """(x, y, theta, wheel speed L, R, voltage L, R, current L, R): what a control
+        period records of the plant, in one call (the sim reads it 15 000 times a run)."""
+        if self.n is not None:
+            return (*self.true_pose(), *self.wheel_speeds(), *self.voltages(), *self.currents())
+        q0 = self._q0
+        xt, yt, _, qw, qx, qy, qz = self.qpos[q0:q0 + 7].tolist()
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        self._theta += wrap_angle(yaw - self._yaw_prev)
+        self._yaw_prev = yaw
+        qv, c, f = self.qvel, self.ctrl, self.actuator_force
+        al, ar = self._al, self._ar
+        return (xt, yt, self._theta, qv.item(self._dl), qv.item(self._dr), c.item(al), c.item(ar),
+                f.item(al) / self._kmot[0], f.item(ar) / self._kmot[1])
+
     def wheel_speeds(self) -> tuple[Any, Any]:
         q = self.qvel
         if self.n is None:

@@ -110,16 +110,13 @@ class Simulation:
         block_start = 0
         rate, n_control, spc = cfg.control_rate_hz, self.n_control, cfg.steps_per_control
         measured, duty = fw.measured_rad_s, fw.duty
-        pose, wheels, volts, amps, advance = pl.true_pose, pl.wheel_speeds, pl.voltages, pl.currents, pl.advance_steps
+        readings, advance, at = pl.readings, pl.advance_steps, refs.at
         for k in range(n_control + 1):
             t = k / rate
             cl, cr = host_counts(pl)
-            xt, yt, tht = pose()
-            wlt, wrt = wheels()
-            vl, vr = volts()
-            il, ir = amps()
+            xt, yt, tht, wlt, wrt, vl, vr, il, ir = readings()
             obs = Observation(xt, yt, tht, measured[0], measured[1], wlt, wrt, duty[0], duty[1], vl, vr, il, ir)
-            rec, state = control_step(t, refs.at(k), cl, cr, obs, state, params)
+            rec, state = control_step(t, at(k), cl, cr, obs, state, params)
             send(rec.wL_cmd, rec.wR_cmd, now_s=t)
             if block is None:
                 table[k] = rec

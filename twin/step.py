@@ -30,6 +30,7 @@ from controllers.trajectories import RefSample, Trajectory
 from .record import Record
 
 NAN = math.nan
+_new = tuple.__new__
 
 
 class Observation(NamedTuple):
@@ -85,16 +86,14 @@ def control_step(t: float, ref: RefSample, counts_left: Any, counts_right: Any, 
     override = (obs.x, obs.y, obs.theta) if p.truth else None
     sp, ts = tracking_step(ref, dl, dr, state.tracking, p.tracking, pose_override=override)
     law = sp.law
-    rec = Record(
-        t=t, x_ref=ref.x, y_ref=ref.y, theta_ref=ref.theta, x=obs.x, y=obs.y, theta=obs.theta,
-        x_odom=ts.x, y_odom=ts.y, theta_odom=ts.theta, X1=NAN, X2=NAN, X3=NAN, rho=NAN, path_error=NAN,
-        X1_ctrl=law.X1, X2_ctrl=law.X2, X3_ctrl=law.X3, V=law.V, Vdot=law.Vdot,
-        v1_raw=law.v1_raw, omega1_raw=law.omega1_raw, v1=law.v1, omega1=law.omega1,
-        held=law.held * 1.0, wheel_scale=sp.wheel_scale, wL_cmd=sp.w_left, wR_cmd=sp.w_right,
-        wL_meas=obs.wL_meas, wR_meas=obs.wR_meas, wL_true=obs.wL_true, wR_true=obs.wR_true,
-        duty_L=obs.duty_L, duty_R=obs.duty_R, volt_L=obs.volt_L, volt_R=obs.volt_R,
-        current_L=obs.current_L, current_R=obs.current_R,
-    )
+    # by position, in Record's field order (a keyword call costs 2 us a period, a tenth of
+    # the step); tests/test_core.py holds every field to its source by name
+    rec = _new(Record, (
+        t, ref.x, ref.y, ref.theta, obs.x, obs.y, obs.theta, ts.x, ts.y, ts.theta, NAN, NAN, NAN, NAN, NAN,
+        law.X1, law.X2, law.X3, law.V, law.Vdot, law.v1_raw, law.omega1_raw, law.v1, law.omega1, law.held * 1.0,
+        sp.wheel_scale, sp.w_left, sp.w_right, obs.wL_meas, obs.wR_meas, obs.wL_true, obs.wR_true,
+        obs.duty_L, obs.duty_R, obs.volt_L, obs.volt_R, obs.current_L, obs.current_R,
+    ))
     return rec, ControlState(ts, counts_left, counts_right)
 
 

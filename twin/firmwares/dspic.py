@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from controllers.pid import PIDParams, PIDState, pid_step
+from controllers.pid import pid_step_float as _pid_float
 
 
 @dataclass(frozen=True)
@@ -144,11 +145,18 @@ class DsPicFirmware:
         self._last_command_s = now_s
         if not enable:
             self._disarm(True)
-        elif arm:
-            newly = ~self.armed if self.n is not None else not self.armed
-            if np.any(newly):
-                self.armed = True if self.n is None else np.ones(self.n, dtype=bool)
-                self.watchdog_tripped = self._flags() if self.n is None else self.watchdog_tripped & ~newly
+        elif not arm:
+            pass
+        elif self.n is None:
+            if not self.armed:
+                self.armed = True
+                self.watchdog_tripped = False
+                self._reset_pid(True)
+        else:
+            newly = ~self.armed
+            if newly.any():
+                self.armed = np.ones(self.n, dtype=bool)
+                self.watchdog_tripped = self.watchdog_tripped & ~newly
                 self._reset_pid(newly)
 
     def _reset_pid(self, which: Any) -> None:
@@ -184,16 +192,29 @@ class DsPicFirmware:
             prev[1] = counts_right
 
     def _tick_float(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
-        """One timer interrupt: sample encoders, run the PIDs, return the duties."""
-        self._sample(counts_left, counts_right)
+        """One timer interrupt: sample encoders, run the PIDs, return the duties. `_sample`
+        written out, and the float PID called directly: 30 000 calls a 150 s run."""
+        self.ticks += 1
+        counts, meas = self.counts, self.measured_rad_s
+        counts[0] = counts_left
+        counts[1] = counts_right
+        prev = self._prev_counts
+        if prev is None:
+            self._prev_counts = [counts_left, counts_right]
+        else:
+            k = self._rad_per_count_tick
+            meas[0] = (counts_left - prev[0]) * k
+            meas[1] = (counts_right - prev[1]) * k
+            prev[0] = counts_left
+            prev[1] = counts_right
         if self.armed and (self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s):
             self.watchdog_tripped = True
             self._disarm(True)
         if not self.armed:
             return 0.0, 0.0
-        p, st, sp, meas = self._pid, self._state, self.setpoint_rad_s, self.measured_rad_s
-        ul, st[0] = pid_step(sp[0] - meas[0], st[0], p)
-        ur, st[1] = pid_step(sp[1] - meas[1], st[1], p)
+        p, st, sp = self._pid, self._state, self.setpoint_rad_s
+        ul, st[0] = _pid_float(sp[0] - meas[0], st[0], p)
+        ur, st[1] = _pid_float(sp[1] - meas[1], st[1], p)
         duty, sat = self.duty, self.saturated
         duty[0], duty[1] = ul, ur
         sat[0] = ul >= p.u_max or ul <= p.u_min
