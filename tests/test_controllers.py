@@ -200,8 +200,8 @@ def test_pid_float_path_matches_the_array_path():
 
 def test_the_float_tracking_step_is_the_blocks_to_the_bit():
     from controllers.lyapunov import LawState, LyapunovParams
-    from controllers.trajectories import RefSample
     from controllers.tracking import TrackingParams, TrackingState, tracking_step_blocks, tracking_step_float
+    from controllers.trajectories import RefSample
 
     rng = np.random.default_rng(7)
     p = TrackingParams(wheel_radius_m=0.0505, track_m=0.182, wheel_speed_max_rad_s=9.9, law=LyapunovParams())
