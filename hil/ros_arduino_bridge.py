@@ -43,13 +43,14 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import serial
 
 from controllers.lyapunov import tracking_error
-from twin.config import tracking_params
+from twin.config import resolve, tracking_params
+from twin.firmwares import FirmwareSpec, model_config
 from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig, SpeedToTicks
 from twin.model import load_robot
 from twin.plant import Plant
@@ -71,10 +72,11 @@ class RabEmulatorOptions:
 
     speed: float = 1.0
     duration_s: float | None = None
+    #: None: the scenario's [firmware] (or the model's, or the kind's default)
     encoder_cpr: int | None = None
-    baud: int = 57600
-    use_base: bool = True
-    raw_pwm_command: bool = True
+    baud: int | None = None
+    use_base: bool | None = None
+    raw_pwm_command: bool | None = None
     reset_on_open: bool = False
     boot_s: float = 1.6
     seed: int = 0
@@ -92,15 +94,16 @@ class RabEmulator:
             raise ValueError("reset_on_open needs the emulator's own pty: a device path cannot see the other end open")
         self.scenario = sc = scenario
         self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-        num = self.robot.numerics
-        self.cpr_source = "set" if opt.encoder_cpr else "the model's"
-        self.config = RosArduinoBridgeConfig(
-            encoder_cpr=int(opt.encoder_cpr or self.robot.encoder_cpr), baud=opt.baud,
-            battery_voltage_v=num["supply_voltage_v"], use_base=opt.use_base, raw_pwm_command=opt.raw_pwm_command)
+        over = {k: v for k, v in (("encoder_cpr", opt.encoder_cpr), ("baud", opt.baud), ("use_base", opt.use_base),
+                                  ("raw_pwm_command", opt.raw_pwm_command)) if v is not None}
+        set_here = opt.encoder_cpr is not None or sc.firmware.get("encoder_cpr") is not None
+        self.cpr_source = "set" if set_here else "the model's"
+        if sc.firmware.kind != RosArduinoBridgeConfig.kind:
+            sc = replace(sc, firmware=FirmwareSpec(RosArduinoBridgeConfig.kind))
+        self.config = resolve(sc, self.robot, firmware_overrides=over).firmware
         self.firmware = RosArduinoBridge(self.config)
+        # the plant counts at the firmware's encoder resolution (Plant takes it from the config)
         self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
-        # the plant counts at the model's resolution; a board with another encoder counts at its own
-        self.plant.counts_per_rad = self.config.encoder_cpr / (2.0 * math.pi)
         self.plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
         self.port = RawPort(port_path)
         self._client_open = True
@@ -489,10 +492,9 @@ def simulate(scenario: Scenario, *, duration_s: float | None = None, control_rat
     sc = scenario
     robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
     cpr = int(encoder_cpr or robot.encoder_cpr)
-    cfg = RosArduinoBridgeConfig(encoder_cpr=cpr, battery_voltage_v=robot.numerics["supply_voltage_v"])
+    cfg = model_config(RosArduinoBridgeConfig.kind, model=sc.model, encoder_cpr=cpr)
     fw = RosArduinoBridge(cfg)
     plant = Plant(robot, fw, seed=sc.seed)
-    plant.counts_per_rad = cpr / (2.0 * math.pi)
     plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
     loop = TickLoop(sc, encoder_cpr=cpr, frame_s=cfg.frame_s, carry=carry)
     dur = sc.duration_s if duration_s is None else duration_s
@@ -526,10 +528,9 @@ def open_loop_speed(w_rad_s: float, *, encoder_cpr: int, carry: bool, control_ra
     ROS diff_drive_controller with `open_loop: true` integrates the commands as odometry)."""
     sc = load_scenario(scenario)
     robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-    cfg = RosArduinoBridgeConfig(encoder_cpr=encoder_cpr, battery_voltage_v=robot.numerics["supply_voltage_v"])
+    cfg = model_config(RosArduinoBridgeConfig.kind, model=sc.model, encoder_cpr=encoder_cpr)
     fw = RosArduinoBridge(cfg)
     plant = Plant(robot, fw, seed=0)
-    plant.counts_per_rad = encoder_cpr / (2.0 * math.pi)
     plant.reset(0.0, 0.0, 0.0)
     conv = SpeedToTicks(encoder_cpr, cfg.frame_s, carry=carry)
     per = round(1.0 / (control_rate_hz * fw.period_s))

@@ -9,7 +9,8 @@ import sys
 
 import numpy as np
 
-from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
+from twin.firmwares import model_config
+from twin.firmwares.dspic import DsPicFirmware
 from twin.model import load_robot
 from twin.plant import Plant
 
@@ -41,7 +42,7 @@ def test_plant_advance_is_tick_by_tick():
     states = []
     for fast in (False, True):
         robot = load_robot("scene")
-        fw = DsPicFirmware(DsPicConfig())
+        fw = DsPicFirmware(model_config())
         plant = Plant(robot, fw)
         plant.reset(0.0, 0.0, 0.3)
         for k in range(200):  # 2 s at 100 Hz, two firmware ticks a period

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from twin.batch import BatchRun
-from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
+from twin.firmwares import model_config
+from twin.firmwares.dspic import DsPicFirmware
 from twin.scenario import BUILTIN, load_scenario
 from twin.sim import Simulation
 
@@ -122,7 +123,7 @@ def test_the_batch_firmware_watchdog_and_saturation_are_the_single_firmwares():
     """Three robots fed what three single firmwares are fed: commands that stop (the
     watchdog trips and latches), a setpoint the duty cannot reach (saturation), one robot
     at rest; every flag and duty tick for tick."""
-    cfg = DsPicConfig(watchdog_s=0.2, rate_hz=200.0)
+    cfg = model_config(watchdog_s=0.2, rate_hz=200.0)
     many = DsPicFirmware(cfg, n=3)
     one = [DsPicFirmware(cfg) for _ in range(3)]
     rng = np.random.default_rng(3)

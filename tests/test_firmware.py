@@ -8,7 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
+from twin.firmwares import model_config
+from twin.firmwares.dspic import DsPicFirmware
 from twin.model import load_robot
 
 
@@ -17,7 +18,7 @@ def _step_response(setpoint: float, seconds: float = 4.0):
     robot = load_robot("scene")
     m, d = robot.model, robot.data
     rate = robot.numerics["firmware_rate_hz"]
-    fw = DsPicFirmware(DsPicConfig(encoder_cpr=robot.encoder_cpr, rate_hz=rate, supply_voltage_v=12.0))
+    fw = DsPicFirmware(model_config(rate_hz=rate))
     robot.reset()
     n_phys = round(1.0 / rate / m.opt.timestep)
     cpr = robot.encoder_cpr
@@ -49,7 +50,7 @@ def test_paper_pid_step_response_settles_without_overshoot(setpoint, record_prop
 
 
 def test_measured_speed_is_count_difference_at_the_firmware_rate():
-    fw = DsPicFirmware(DsPicConfig(encoder_cpr=6400, rate_hz=200.0))
+    fw = DsPicFirmware(model_config(encoder_cpr=6400, rate_hz=200.0))
     fw.command(1.0, 1.0, now_s=0.0)
     fw.tick(0, 0, now_s=0.0)
     fw.tick(10, -3, now_s=0.005)
@@ -58,7 +59,7 @@ def test_measured_speed_is_count_difference_at_the_firmware_rate():
 
 
 def test_watchdog_brakes_and_latches_until_armed_again():
-    fw = DsPicFirmware(DsPicConfig(watchdog_s=0.2, rate_hz=200.0))
+    fw = DsPicFirmware(model_config(watchdog_s=0.2, rate_hz=200.0))
     fw.command(3.0, 3.0, now_s=0.0)
     for k in range(40):  # 0.2 s of ticks, commands stop after t = 0
         duty = fw.tick(0, 0, now_s=k * 0.005)
@@ -72,7 +73,7 @@ def test_watchdog_brakes_and_latches_until_armed_again():
 
 
 def test_gains_change_at_run_time():
-    fw = DsPicFirmware(DsPicConfig())
+    fw = DsPicFirmware(model_config())
     fw.command(1.0, 1.0, now_s=0.0)
     fw.tick(0, 0, now_s=0.0)
     a = fw.tick(0, 0, now_s=0.005)[0]

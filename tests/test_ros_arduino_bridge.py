@@ -21,11 +21,11 @@ import pytest
 import serial
 
 from hil.ros_arduino_bridge import BadReply, InvalidCommand, RabClient, ReplyTimeout
+from twin.firmwares import model_config
 from twin.firmwares.ros_arduino_bridge import (
     PidState,
     RosArduinoBridge,
     RosArduinoBridgeBatch,
-    RosArduinoBridgeConfig,
     SpeedToTicks,
     atoi,
     c_div,
@@ -116,13 +116,18 @@ def test_update_pid_resets_once_when_not_moving():
 # the firmware's timing ------------------------------------------------------------------
 
 
+def _cfg(**settings):
+    """The config a run on the shipped model resolves, with `settings` on top."""
+    return model_config("ros_arduino_bridge", **settings)
+
+
 def _run(fw: RosArduinoBridge, ms_from: int, ms_to: int, counts=lambda ms: (0, 0)) -> None:
     for ms in range(ms_from, ms_to):
         fw.tick(*counts(ms), now_s=ms / 1e3)
 
 
 def test_pid_frames_fall_when_millis_passes_next_pid():
-    fw = RosArduinoBridge()
+    fw = RosArduinoBridge(_cfg())
     _run(fw, 0, 34)
     assert fw.frames == 0  # millis() 33 is not > nextPID 33
     _run(fw, 34, 35)
@@ -132,7 +137,7 @@ def test_pid_frames_fall_when_millis_passes_next_pid():
 
 
 def test_auto_stop_two_seconds_after_the_last_m():
-    fw = RosArduinoBridge()
+    fw = RosArduinoBridge(_cfg())
     _run(fw, 0, 500)
     fw.run_line(b"m 20 20", now_s=0.5)
     # the wheels do not turn here, so the PID winds the PWM up
@@ -143,7 +148,7 @@ def test_auto_stop_two_seconds_after_the_last_m():
 
 
 def test_commands_as_run_command_answers_them():
-    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=3436))
+    fw = RosArduinoBridge(_cfg(encoder_cpr=3436))
     fw.tick(1234, -56, now_s=0.0)
     assert fw.run_line(b"e", now_s=0.0) == b"1234 -56\r\n"
     assert fw.run_line(b"r", now_s=0.0) == b"OK\r\n"
@@ -160,7 +165,7 @@ def test_commands_as_run_command_answers_them():
 
 
 def test_parser_quirks_of_loop():
-    fw = RosArduinoBridge()
+    fw = RosArduinoBridge(_cfg())
     fw.run_line(b"m 1 2 3", now_s=0.0)  # a third argument joins the second
     assert fw.pid.target.tolist() == [1, 23]
     fw.run_line(b"m  7 8", now_s=0.0)  # two spaces: argv1 empty, argv2 "78"
@@ -171,7 +176,7 @@ def test_parser_quirks_of_loop():
 
 
 def test_without_use_base_only_b_answers():
-    fw = RosArduinoBridge(RosArduinoBridgeConfig(use_base=False))
+    fw = RosArduinoBridge(_cfg(use_base=False))
     assert fw.run_line(b"b", now_s=0.0) == b"57600\r\n"
     for c in (b"e", b"m 1 1", b"r", b"u 1:2:3:4", b"o 1 1"):
         assert fw.run_line(c, now_s=0.0) == b"Invalid Command\r\n"
@@ -192,7 +197,7 @@ def test_speed_to_ticks_carries_the_fraction():
 def test_the_batch_runs_the_same_pid_as_one_board():
     rng = np.random.default_rng(3)
     n = 4
-    cfg = RosArduinoBridgeConfig()
+    cfg = _cfg()
     boards = [RosArduinoBridge(cfg) for _ in range(n)]
     batch = RosArduinoBridgeBatch(n, cfg)
     counts = np.zeros((n, 2), dtype=np.int64)
@@ -286,7 +291,7 @@ def _in_process_speeds(ticks, cpr: int, period_s: float) -> tuple[float, float]:
     """What `twin sim` with this firmware gives for `m` at a fixed rate: ticks per frame
     over 2-4 s, the window the wire test measures."""
     robot = load_robot("scene")
-    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=cpr))
+    fw = RosArduinoBridge(_cfg(encoder_cpr=cpr))
     plant = Plant(robot, fw)
     plant.counts_per_rad = cpr / (2 * math.pi)
     plant.reset(0.0, 0.0, 0.0)
@@ -431,7 +436,7 @@ def test_a_dtr_reset_keeps_the_first_reply_back_for_the_bootloader():
 
 
 def test_command_in_rad_s_sends_what_a_carrying_host_would():
-    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=3436))
+    fw = RosArduinoBridge(_cfg(encoder_cpr=3436))
     want = 1.3 * 3436 / (2 * np.pi) * 0.033
     sent = []
     for k in range(100):

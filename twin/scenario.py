@@ -60,6 +60,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from controllers.lyapunov import LyapunovParams
 from controllers.trajectories import TRAJECTORIES, Trajectory
 
 from .disturbances import DISTURBANCES, Disturbance
@@ -102,6 +103,10 @@ _SECTIONS = {
 }
 
 
+#: the law's defaults (the paper's K1, K2) live in LyapunovParams alone
+_LAW = LyapunovParams()
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -113,8 +118,8 @@ class Scenario:
     x0_m: float = 0.0
     y0_m: float = 0.0
     theta0_rad: float = 0.0
-    K1: float = 0.1
-    K2: float = 2.5
+    K1: float = _LAW.K1
+    K2: float = _LAW.K2
     steering_hold: bool = False
     pose_source: str = "odometry"
     firmware: FirmwareSpec = field(default_factory=FirmwareSpec)
@@ -290,8 +295,8 @@ def from_dict(raw: dict[str, Any]) -> Scenario:
         x0_m=_number("initial_pose.x_m", pose.get("x_m", 0.0)),
         y0_m=_number("initial_pose.y_m", pose.get("y_m", 0.0)),
         theta0_rad=_number("initial_pose.theta_rad", pose.get("theta_rad", 0.0)),
-        K1=_number("controller.K1", ctl.get("K1", 0.1), positive=True),
-        K2=_number("controller.K2", ctl.get("K2", 2.5), positive=True),
+        K1=_number("controller.K1", ctl.get("K1", _LAW.K1), positive=True),
+        K2=_number("controller.K2", ctl.get("K2", _LAW.K2), positive=True),
         steering_hold=hold,
         pose_source=source,
         firmware=firmware,

@@ -73,7 +73,7 @@ class Kind:
 
 FIRMWARES: dict[str, Kind] = {
     "dspic": Kind(dspic.DsPicConfig, dspic.DsPicFirmware,
-                  from_model=("encoder_cpr", "rate_hz", "supply_voltage_v", "watchdog_s")),
+                  from_model=("encoder_cpr", "rate_hz=firmware_rate_hz", "supply_voltage_v", "watchdog_s")),
 }
 
 
@@ -141,3 +141,11 @@ def resolve_config(spec: FirmwareSpec, model_numerics: dict[str, float]) -> Any:
 
 def make_firmware(config: Any, *, n: int | None = None) -> FirmwareModel:
     return FIRMWARES[config.kind].firmware(config, n=n)
+
+
+def model_config(name: str = "dspic", *, model: str = "scene", **settings: Any) -> Any:
+    """A kind's config as a run on `model` would resolve it, with `settings` on top: for
+    tests and scripts that build a firmware alone."""
+    from ..model import load_robot
+
+    return resolve_config(FirmwareSpec(name, tuple(settings.items())), load_robot(model).numerics)

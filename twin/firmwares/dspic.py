@@ -1,6 +1,6 @@
 """The paper's firmware: what the dsPIC runs in its timer interrupt, for one robot or N.
 
-    fw = DsPicFirmware(DsPicConfig(encoder_cpr=6400, rate_hz=200, supply_voltage_v=12))
+    fw = DsPicFirmware(DsPicConfig(encoder_cpr=6400, rate_hz=200, supply_voltage_v=12, watchdog_s=0.2))
     fw.command(w_left, w_right, now_s=t)          # a setpoint arrives (rad/s)
     duty_l, duty_r = fw.tick(counts_l, counts_r, now_s=t)   # each firmware period
 
@@ -39,18 +39,19 @@ from controllers.pid import pid_step_float as _pid_float
 
 @dataclass(frozen=True)
 class DsPicConfig:
-    """Defaults: the paper's Table 1 gains; the rest come from the model's numerics
-    (encoder_cpr, rate_hz, supply_voltage_v, watchdog_s), see `twin.firmwares`."""
+    """The gains default to the paper's Table 1; the physical and timing fields have no
+    default here: they are the model's numerics (encoder_cpr, rate_hz, supply_voltage_v,
+    watchdog_s in the MJCF), which `twin.firmwares.resolve_config` fills in."""
 
     kind: ClassVar[str] = "dspic"
     #: what a scenario's value must be (twin.scenario checks, naming the key)
     CHECKS: ClassVar[dict[str, str]] = {"encoder_cpr": "positive_int", "rate_hz": "positive",
                                         "supply_voltage_v": "positive", "watchdog_s": "positive",
                                         "kp": "nonneg", "ki": "nonneg", "kd": "nonneg"}
-    encoder_cpr: int = 6400
-    rate_hz: float = 200.0
-    supply_voltage_v: float = 12.0
-    watchdog_s: float = 0.2
+    encoder_cpr: int
+    rate_hz: float
+    supply_voltage_v: float
+    watchdog_s: float
     kp: float = 0.0127
     ki: float = 0.1573
     kd: float = 0.0

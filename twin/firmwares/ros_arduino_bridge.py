@@ -1,7 +1,7 @@
 """ROSArduinoBridge's firmware as a plug-in of the twin: its integer PID, its 33 ms frame,
 its auto-stop and its text command parser, exact to the C.
 
-    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=3436))
+    fw = RosArduinoBridge(RosArduinoBridgeConfig(encoder_cpr=3436, battery_voltage_v=12.0))
     reply = fw.run_line(b"m 40 40", now_s=t)      # b"OK\\r\\n", as Serial.println sends it
     duty_l, duty_r = fw.tick(counts_l, counts_r, now_s=t)   # every period_s (1 ms: millis())
     fw.counts, fw.measured_rad_s, fw.duty, fw.armed, fw.watchdog_tripped, fw.saturated
@@ -78,7 +78,8 @@ class RosArduinoBridgeConfig:
         "ki": "nonneg_int", "ko": "positive_int", "battery_voltage_v": "positive", "driver_drop_v": "nonneg",
         "pwm_full_scale": "positive_int", "period_s": "positive", "use_base": "bool", "raw_pwm_command": "bool",
         "int_bits": "positive_int", "arg_buffer_bytes": "positive_int"}
-    encoder_cpr: int = 6400
+    encoder_cpr: int  # the model's numeric unless set: no second default here
+    battery_voltage_v: float  # the model's supply_voltage_v unless set
     pid_rate_hz: int = 30
     max_pwm: int = 255
     auto_stop_interval_ms: int = 2000
@@ -87,7 +88,6 @@ class RosArduinoBridgeConfig:
     kd: int = 12
     ki: int = 0
     ko: int = 50
-    battery_voltage_v: float = 12.0
     motor_driver: str = "L298N"
     driver_drop_v: float = 2.0
     pwm_full_scale: int = 255
@@ -286,8 +286,8 @@ class RosArduinoBridge:
     `twin.firmware.Firmware`: `tick`, `reset`, `counts`, `measured_rad_s`, `duty`, `armed`
     (`moving`), `watchdog_tripped` (the auto-stop fired), `saturated`."""
 
-    def __init__(self, config: RosArduinoBridgeConfig | None = None, *, carry: bool = True) -> None:
-        self.config = c = config or RosArduinoBridgeConfig()
+    def __init__(self, config: RosArduinoBridgeConfig, *, carry: bool = True) -> None:
+        self.config = c = config
         self._rad_s_per_tick = 2.0 * math.pi / c.encoder_cpr / c.frame_s
         self._to_ticks = SpeedToTicks(c.encoder_cpr, c.frame_s, carry=carry)
         self.parser = Parser(c.arg_buffer_bytes)
@@ -547,9 +547,9 @@ class RosArduinoBridgeBatch:
     the same 33 ms frame and auto-stop. Targets come in ticks per frame
     (`set_speeds_ticks`); gains may be arrays of shape (n, 1) for tuning."""
 
-    def __init__(self, n: int, config: RosArduinoBridgeConfig | None = None, *, kp=None, kd=None, ki=None,
+    def __init__(self, n: int, config: RosArduinoBridgeConfig, *, kp=None, kd=None, ki=None,
                  ko=None) -> None:
-        self.config = c = config or RosArduinoBridgeConfig()
+        self.config = c = config
         self.n = n
         self.kp = c.kp if kp is None else kp
         self.kd = c.kd if kd is None else kd
