@@ -106,6 +106,11 @@ class Robot:
         mujoco.mj_forward(self.model, self.data)
 
 
+#: tire collision shapes whose first size is the wheel radius
+_WHEEL_GEOMS = {int(g) for g in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_SPHERE,
+                                 mujoco.mjtGeom.mjGEOM_CAPSULE)}
+
+
 def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, path: Path) -> int:
     i = mujoco.mj_name2id(model, kind, name)
     if i < 0:
@@ -147,8 +152,9 @@ def load_robot(name_or_path: str | Path = "scene", *, timestep_s: float | None =
         numerics[name] = float(model.numeric_data[model.numeric_adr[i]])
     home = _id(model, mujoco.mjtObj.mjOBJ_KEY, "home", path)
     for w in (left, right):
-        if model.geom_type[w.geom] != mujoco.mjtGeom.mjGEOM_CYLINDER:
-            raise ModelError(f"model {path}: wheel geom {w.geom} must be a cylinder")
+        if int(model.geom_type[w.geom]) not in _WHEEL_GEOMS:
+            raise ModelError(f"model {path}: wheel geom {w.geom} must be a cylinder, a sphere or a capsule "
+                             "(its first size is the wheel radius)")
         if model.actuator_dyntype[w.actuator] != mujoco.mjtDyn.mjDYN_DCMOTOR:
             raise ModelError(f"model {path}: wheel actuators must be dcmotor actuators")
     radius = float(model.geom_size[left.geom, 0])

@@ -11,6 +11,15 @@
 <mujoco model="diffbot">
   <compiler angle="radian" autolimits="true"/>
 
+  <!-- The robot's own options, so this file compiles and runs alone (Menagerie's
+       convention: a robot's required options live with the robot). 1 ms: the firmware
+       period (5 ms) divides by it, and the tire's 2 ms contact time constant is two
+       steps, the least MuJoCo keeps stable. implicitfast: the gearbox damping and the
+       reflected rotor inertia make the wheel stiff; implicit damping keeps it stable.
+       elliptic cones: friction that is isotropic, so a wheel grips the same in every
+       direction (pyramidal cones bias the drift of a turning robot). -->
+  <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
+
   <custom>
     <!-- Paper, section 3: wheel speed limit at the nominal 12 V. -->
     <numeric name="wheel_speed_max_rad_s" data="9.9"/>
@@ -88,20 +97,25 @@
     <!-- Axle height = wheel radius, so the wheels touch z = 0 at rest. -->
     <body name="chassis" pos="0 0 0.0505" childclass="diffbot">
       <freejoint name="root"/>
-      <!-- Assumed 1.1 kg: plate, two ~0.2 kg gearmotors, a 12 V battery pack, the board.
-           Its centre is 30 mm behind the axle so about 30 % of the weight is on the
-           caster, enough to keep the robot from pitching forward under braking.
-           Box 180 x 140 x 50 mm (assumed): room for the board and pack between the
-           wheels, its underside 40 mm above the floor. No contact: only the tires and
-           the caster touch the floor. -->
-      <geom name="chassis" class="collision" type="box" size="0.09 0.07 0.025"
-            pos="-0.03 0 0.015" mass="1.1" contype="0" conaffinity="0"/>
+      <!-- Assumed 1.1 kg: plate, two ~0.2 kg gearmotors, a 12 V battery pack, the board,
+           as a uniform box 180 x 140 x 50 mm (room for the board and pack between the
+           wheels, its underside 40 mm above the floor) centred 30 mm behind the axle,
+           so about 30 % of the weight is on the caster, enough to keep the robot from
+           pitching forward under braking. With the 0.02 kg caster ball below, the body
+           is 1.12 kg; these are the two solids combined (README step 5: the mass, the
+           centre of mass and the principal inertia the compiler derives from a 1.1 kg
+           box geom and the ball, to 10 digits). Only the tires and the caster touch the
+           floor, so the chassis has no collision geom. -->
+      <inertial mass="1.12" pos="-0.03125 0 0.01405357143" quat="0 0.6977932552 0 0.7162992203"
+                diaginertia="0.004866074397 0.003351843452 0.002080352389"/>
       <geom name="chassis_visual" class="visual" type="box" size="0.09 0.07 0.025"
             pos="-0.03 0 0.015" rgba="0.25 0.3 0.35 1"/>
       <!-- A 40 mm orange bar on top, pointing forward: the heading, at a glance. -->
       <geom name="heading_marker" class="visual" type="box" size="0.02 0.005 0.002"
             pos="0.04 0 0.041" rgba="0.9 0.5 0.1 1"/>
       <!-- The caster ball: radius 12.5 mm, 100 mm behind the axle, its bottom at z = 0. -->
+      <!-- Its 0.02 kg is in the chassis's inertial above (a body with an <inertial>
+           takes no mass from its geoms). -->
       <geom name="caster" class="caster" size="0.0125" pos="-0.10 0 -0.038" mass="0.02"/>
       <site name="chassis_site" pos="0 0 0"/>
 
@@ -139,15 +153,11 @@
     <dcmotor name="right_motor" joint="right_wheel" class="wheel"/>
   </actuator>
 
+  <!-- The sensors something reads: the wheel angles, which `twin calibrate` fits the
+       model to (the encoders measure them). The twin's own loop reads the state. -->
   <sensor>
     <jointpos name="left_wheel_angle" joint="left_wheel"/>
     <jointpos name="right_wheel_angle" joint="right_wheel"/>
-    <jointvel name="left_wheel_vel" joint="left_wheel"/>
-    <jointvel name="right_wheel_vel" joint="right_wheel"/>
-    <framepos name="chassis_pos" objtype="site" objname="chassis_site"/>
-    <framequat name="chassis_quat" objtype="site" objname="chassis_site"/>
-    <actuatorfrc name="left_motor_torque" actuator="left_motor"/>
-    <actuatorfrc name="right_motor_torque" actuator="right_motor"/>
   </sensor>
 
   <keyframe>

@@ -4,13 +4,7 @@
 <mujoco model="diffbot scene">
   <include file="diffbot.xml"/>
 
-  <!-- 1 ms: the firmware period (5 ms) divides by it, and the tire's 2 ms contact
-       time constant is two steps, the least MuJoCo keeps stable. implicitfast: the
-       gearbox damping and the reflected rotor inertia make the wheel stiff; implicit
-       damping keeps it stable. elliptic cones: friction that is isotropic, so a wheel
-       grips the same in every direction (pyramidal cones bias the drift of a turning
-       robot). -->
-  <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
+  <!-- The options (timestep, integrator, cone) come with the robot: diffbot.xml. -->
 
   <!-- The viewer's framing: both experiments stay within about 1.5 m of the origin
        but the Lissajous, which reaches x = -3.75 m. -->
