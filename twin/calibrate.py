@@ -140,12 +140,12 @@ def _set_caster(spec: mujoco.MjSpec, v: float) -> None:
 CANDIDATES: dict[str, _Candidate] = {c.name: c for c in (
     _Candidate("motor_resistance_ohm", "ohm", lambda s: float(_motors(s)[0].gainprm[0]), _set_gain(0),
                "in a valley with the other motor terms"),
-    _Candidate("joint_damping_nms_rad", "N m s/rad", lambda s: float(_wheel_joints(s)[0].damping[0]), _set_damping,
-               "acts like back-EMF damping (K^2/R): the data sees only their sum"),
+    _Candidate("motor_constant_nm_a", "N m/A", lambda s: float(_motors(s)[0].gainprm[1]), _set_gain(1),
+               "a first-order motor shows K only through K/R and K^2/R, which the others already span"),
     _Candidate("rotor_armature_kgm2", "kg m^2", lambda s: float(_motors(s)[0].armature), _set_armature,
                "the session's accelerations do not separate inertia from the motor gain"),
-    _Candidate("motor_constant_nm_a", "N m/A", lambda s: float(_motors(s)[0].gainprm[1]), _set_gain(1),
-               "a first-order motor shows K only through K/R and K^2/R, already spanned by R and damping"),
+    _Candidate("joint_damping_nms_rad", "N m s/rad", lambda s: float(_wheel_joints(s)[0].damping[0]), _set_damping,
+               "acts like back-EMF damping K^2/R, of which it is ~6 %: the data sees only their sum"),
     _Candidate("caster_friction", "-", lambda s: float(s.geom("caster").friction[0]), _set_caster,
                "the caster's drag is too small in this session to see"),
     _Candidate("chassis_mass_kg", "kg", lambda s: float(s.geom("chassis").mass), _set_mass,
@@ -154,8 +154,12 @@ CANDIDATES: dict[str, _Candidate] = {c.name: c for c in (
                "the tires never slipped, so their friction limit leaves no trace"),
 )}
 
-#: the order in which candidates are freed: the motor's own numbers first, because they
-#: vary most between units and with temperature; mass last, because a scale measures it
+#: the order in which candidates are freed. The motor's own numbers first: they vary most
+#: between units and with temperature. Damping after them, so it is the one fixed of the
+#: four a first-order motor cannot all show: it is ~6 % of the speed-proportional torque
+#: (the rest is back-EMF), so 30 % wrong moves the others ~2 %, where a fixed K 30 % off
+#: leaves no positive damping that fits (measured: the fit runs into its bounds). Mass
+#: last: a scale measures it.
 DEFAULT_PARAMS: tuple[str, ...] = tuple(CANDIDATES)
 
 
@@ -275,6 +279,9 @@ class Calibration:
     rms_counts_after: float
     iterations: int
     wall_time_s: float
+    #: free -> fixed -> how many % the fitted value moves per % the fixed one is off
+    #: (from the Jacobian at the nominal): what "identifiable" is conditional on
+    leverage: dict[str, dict[str, float]] = field(default_factory=dict)
     warnings: tuple[str, ...] = field(default=())
 
     def as_dict(self) -> dict[str, Any]:
@@ -289,6 +296,7 @@ class Calibration:
             },
             "correlation": {"names": list(self.free), "matrix": self.correlation.round(6).tolist()},
             "rms_counts_before": self.rms_counts_before, "rms_counts_after": self.rms_counts_after,
+            "leverage": self.leverage,
             "iterations": self.iterations, "wall_time_s": self.wall_time_s, "warnings": list(self.warnings),
         }
 
@@ -302,6 +310,11 @@ class Calibration:
                              f" nominal {self.nominal[n]:.5g}")
             else:
                 lines.append(f"  {n:24s} {self.values[n]:.5g} {unit} fixed: {self.fixed[n]}")
+        for n, lev in self.leverage.items():
+            big = sorted(lev.items(), key=lambda kv: -abs(kv[1]))[:2]
+            if big and abs(big[0][1]) >= 0.05:
+                lines.append(f"  {n} moves " + ", ".join(f"{v:+.2g} % per % of {k}" for k, v in big)
+                             + " if those fixed values are off")
         lines.append(f"  residual: {self.rms_counts_before:.4g} -> {self.rms_counts_after:.4g} counts RMS"
                      f" ({self.iterations} iterations, {self.wall_time_s:.1f} s)")
         lines += [f"  warning: {w}" for w in self.warnings]
@@ -559,6 +572,14 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
     for i, n in enumerate(free):
         values[n] = float(x[i] * nominal[n])
         interval[n] = float(half[i] * nominal[n])
+    # d x_free / d x_fixed at fixed residual: -(Jf' Jf)^-1 Jf' Jx, both in multipliers
+    idx = {n: i for i, n in enumerate(names)}
+    jf = jac0[:, [idx[n] for n in free]]
+    leverage: dict[str, dict[str, float]] = {n: {} for n in free}
+    for n in fixed:
+        moved = -np.linalg.lstsq(jf, jac0[:, idx[n]], rcond=None)[0]
+        for i, m in enumerate(free):
+            leverage[m][n] = round(float(moved[i]), 4)
     warnings = []
     lo, hi = 0.25, 4.0
     for i, n in enumerate(free):
@@ -571,7 +592,7 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
         date=datetime.now(UTC).strftime("%Y-%m-%d"), free=tuple(free), fixed=fixed, values=values,
         nominal=nominal, interval=interval, correlation=corr, rms_counts_before=rms_before,
         rms_counts_after=float(np.sqrt(np.mean(r ** 2))), iterations=iters,
-        wall_time_s=time.perf_counter() - wall0, warnings=tuple(warnings))
+        wall_time_s=time.perf_counter() - wall0, leverage=leverage, warnings=tuple(warnings))
 
 
 # -- writing the calibrated MJCF ------------------------------------------------------

@@ -47,11 +47,13 @@ def _steps(u: float) -> float:
 
 
 def _chirp_square(u: float) -> float:
-    # a square wave whose frequency rises 0.5 -> 4 Hz over the segment: the phase is
-    # the integral of the frequency, normalised so a 3 s segment gives those figures
-    t = 3.0 * u
-    phase = 0.5 * t + (4.0 - 0.5) * t * t / (2 * 3.0)
-    return 0.5 if math.sin(2.0 * math.pi * phase) >= 0.0 else -0.5
+    # a square wave whose frequency rises 0.5 -> 4 Hz, then the same upside down, so the
+    # two halves cancel: the phase is the integral of the frequency, normalised so a
+    # 3 s segment gives those figures
+    sign = 1.0 if u < 0.5 else -1.0
+    t = 1.5 * (2.0 * u % 1.0)
+    phase = 0.5 * t + (4.0 - 0.5) * t * t / (2 * 1.5)
+    return sign * (0.5 if math.sin(2.0 * math.pi * phase) >= 0.0 else -0.5)
 
 
 _ALL: tuple[tuple[str, float, _Shape], ...] = (
