@@ -551,9 +551,12 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
             raise CalibrationError(f"sessions {', '.join(r.name for r in recs)} leave no parameter to fit: "
                                    + "; ".join(f"{n} {why}" for n, why in fixed.items()))
         pd = _params(sysid, nominal, names, free)
-        # the backend prints every iteration whatever optimize's verbose says: to a buffer
+        # the backend prints every iteration whatever optimize's verbose says: to a buffer.
+        # mu_factor 10, not 1.26: at the noise floor no step reduces the cost, and the
+        # backend raises mu to mu_max before it stops, one 30 s rollout per rise (measured:
+        # 140 rollouts, 30 s, at 1.26; 14 at 10)
         opt, res = sysid.optimize(pd, residual_fn, optimizer="mujoco", verbose=False, max_iters=max_iters,
-                                  eps=1e-6, xtol=xtol, output=io.StringIO())
+                                  eps=1e-6, xtol=xtol, mu_factor=10.0, output=io.StringIO())
         f = _flat(residual_fn, opt)
         x = opt.as_vector()
         r, jac = _jacobian(f, x, 1e-4)
