@@ -156,6 +156,23 @@ def test_fixed_values_off_move_the_scale_not_k(tmp_path):
     assert closed_loop_check(out, session).angle_rms_counts < 0.5
 
 
+@pytest.mark.slow
+def test_in_place_and_steady_sessions(tmp_path):
+    # spinning on the spot still separates R, K and the armature; a steady run cannot see
+    # the inertia, and says so
+    hidden = _hidden(3, ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2"))
+    write_model(hidden, tmp_path / "hidden.xml")
+    spin = record(excitation(30.0, wheel_speed_max_rad_s=WHEEL_MAX, in_place=True), 30.0,
+                  model=tmp_path / "hidden.xml", name="spin")
+    cal = calibrate(spin)
+    for n in ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2"):
+        assert abs(cal.values[n] / hidden[n] - 1) < 0.05, n
+    steady = record(lambda t: (2.0, 2.0), 10.0, model=tmp_path / "hidden.xml", name="steady")
+    cal = calibrate(steady)
+    assert "rotor_armature_kgm2" in cal.fixed
+    assert any("excite too little to fit rotor_armature_kgm2" in w for w in cal.warnings)
+
+
 def test_all_free_reports_the_valley(nominal_session):
     # the first 12 s (ramps and steps) are enough to show it, at a third of the cost
     s, n = nominal_session, 2400

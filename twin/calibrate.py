@@ -10,27 +10,32 @@ What is fitted. The model `calibrate` simulates is the whole robot on the floor 
 MJCF scene, driven open-loop by the recorded voltages (duty times supply, held over each
 firmware tick), and compared with the recorded encoder angles at every tick. The whole
 robot rather than each wheel alone: on the floor each wheel carries part of the chassis'
-inertia (about a tenth of the total, more in a straight line than in a spin), and a
-wheel-alone model fitted to floor data puts that into the armature and the resistance
-(measured in tests/test_calibrate.py and the README's calibration section).
-Open-loop rather than through the firmware: the recorded duty is what the motors saw,
-so the fit needs no PID and its cost is smooth; the firmware's PID with integer counts
-gives a jagged cost a gradient method stalls on. `closed_loop_check` then runs the
-fitted model through the firmware under the recorded setpoints.
+inertia (about a tenth of the total), and a wheel-alone model (chassis held in the air)
+fitted to floor data cannot match it (measured: 27 counts RMS left, R 25-34 % off, where
+the floor model leaves the encoder's 0.3). Open-loop rather than through the firmware:
+the recorded duty is what the motors saw, so the fit needs no PID and its cost is
+smooth; the firmware's PID with integer counts gives a jagged cost a gradient method
+stalls on. `closed_loop_check` then runs the fitted model through the firmware under the
+recorded setpoints.
 
 What the data can say. A first-order DC motor without inductance, loaded by an inertia,
 shows two numbers: its volts-to-acceleration gain K/(R J) and its speed decay
-(K^2/R + b)/J. The robot's two modes (straight and spinning) load it with different
-inertias, which adds their ratio. So not every candidate can be fitted at once: K^2/R
-and the gearbox damping b act alike, and scaling every torque and inertia together
-changes nothing. `calibrate` therefore looks at the Jacobian at the nominal values and
-frees the candidates in the order given as long as each adds a direction the data can
-see (its sensitivity above the encoder's resolution, and no more than
-`max_collinearity` of it explained by those already free); the rest stay at the MJCF's
-values and `Calibration.fixed` says why. By default that frees resistance, damping,
-armature and caster friction, and fixes the motor constant (a datasheet value, in a
-valley with the resistance and damping), the chassis mass (weigh it: from wheel motion
-it trades against the armature) and the tire friction (no gradient while the tires grip).
+(K^2/R + b)/J; the robot's two modes (straight and spinning) load it with different
+inertias, which adds their ratio. K^2/R and the gearbox damping b act alike, and scaling
+R down and every inertia, mass and damping up together changes almost nothing (only the
+wheels' and caster's own masses resist). So `calibrate` looks at the Jacobian at the
+nominal values and frees the candidates in the order given as long as each adds a
+direction the data can see (a 10 % change moves the counts by more than
+`min_sensitivity_counts` RMS, and no more than `max_collinearity` of its effect is that
+of those already free); the rest stay at the MJCF's values and `Calibration.fixed` says
+why. On an `excitation` session that frees resistance, motor constant and armature, and
+fixes damping (about 6 % of the speed losses, the rest being back-EMF), caster friction
+(too small to see), chassis mass (it trades against the armature) and tire friction (no
+gradient while the tires grip). Identifiable means identifiable given the fixed values:
+`Calibration.leverage` says how far each fitted value moves per % a fixed one is off
+(the chassis mass sets the scale: R moves -0.9 % and the armature +0.95 % per % of
+mass, K 0.05 %), so weigh the robot. Intervals are sysid's `calculate_intervals`,
+widened for the residuals' autocorrelation (quantisation is not white noise).
 
 Timing convention of a recording: `counts[i]` are sampled at `time_s[i]`, and `duty[i]` is
 the duty the firmware computed from them and applied from `time_s[i]` to `time_s[i+1]`:
@@ -93,7 +98,7 @@ class _Candidate:
     unit: str
     read: Callable[[mujoco.MjSpec], float]
     write: Callable[[mujoco.MjSpec, float], None]
-    why_fixed: str  # the default reason, when the data cannot separate it
+    note: str  # the physics behind it being fixed, said beside the evidence
 
 
 def _motors(spec: mujoco.MjSpec):
@@ -139,20 +144,23 @@ def _set_caster(spec: mujoco.MjSpec, v: float) -> None:
 
 CANDIDATES: dict[str, _Candidate] = {c.name: c for c in (
     _Candidate("motor_resistance_ohm", "ohm", lambda s: float(_motors(s)[0].gainprm[0]), _set_gain(0),
-               "in a valley with the other motor terms"),
+               "the motor shows R only through K/R and K^2/R"),
     _Candidate("motor_constant_nm_a", "N m/A", lambda s: float(_motors(s)[0].gainprm[1]), _set_gain(1),
-               "a first-order motor shows K only through K/R and K^2/R, which the others already span"),
+               "the motor shows K only through K/R and K^2/R"),
     _Candidate("rotor_armature_kgm2", "kg m^2", lambda s: float(_motors(s)[0].armature), _set_armature,
-               "the session's accelerations do not separate inertia from the motor gain"),
+               "inertia shows only in accelerations"),
     _Candidate("joint_damping_nms_rad", "N m s/rad", lambda s: float(_wheel_joints(s)[0].damping[0]), _set_damping,
-               "acts like back-EMF damping K^2/R, of which it is ~6 %: the data sees only their sum"),
+               "acts like the back-EMF damping K^2/R, of which it is ~6 %"),
     _Candidate("caster_friction", "-", lambda s: float(s.geom("caster").friction[0]), _set_caster,
-               "the caster's drag is too small in this session to see"),
+               "the caster's drag is small beside the motors' losses"),
     _Candidate("chassis_mass_kg", "kg", lambda s: float(s.geom("chassis").mass), _set_mass,
-               "from wheel motion it trades against the armature (weigh the robot instead)"),
+               "from wheel motion it trades against the armature: weigh the robot"),
     _Candidate("wheel_friction", "-", lambda s: float(s.geom("left_wheel").friction[0]), _set_tire,
-               "the tires never slipped, so their friction limit leaves no trace"),
+               "acts only when a tire slips"),
 )}
+
+#: what an excitation session always shows: fixed, they are worth a warning
+_MOTOR_TERMS = ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2")
 
 #: the order in which candidates are freed. The motor's own numbers first: they vary most
 #: between units and with temperature. Damping after them, so it is the one fixed of the
@@ -461,7 +469,8 @@ def _select(jac: np.ndarray, names: Sequence[str], *, min_sensitivity_counts: fl
         col = jac[:, i]
         rms10 = 0.1 * float(np.linalg.norm(col)) / math.sqrt(m)
         if rms10 < min_sensitivity_counts:
-            fixed[n] = f"{CANDIDATES[n].why_fixed} (a 10 % change moves the counts by {rms10:.2g} RMS)"
+            fixed[n] = (f"too small to see: a 10 % change moves the counts by {rms10:.2g} RMS "
+                        f"({CANDIDATES[n].note})")
             continue
         if basis.shape[1]:
             coef, *_ = np.linalg.lstsq(basis, col, rcond=None)
@@ -470,8 +479,8 @@ def _select(jac: np.ndarray, names: Sequence[str], *, min_sensitivity_counts: fl
             explained = 0.0
         if explained > max_collinearity:
             partners = [free[k] for k in np.argsort(-np.abs(coef))[:2]]
-            fixed[n] = (f"{CANDIDATES[n].why_fixed} ({explained:.6f} of its effect is that of "
-                        f"{' and '.join(partners)})")
+            fixed[n] = (f"not separable: all but {1.0 - explained:.1g} of its effect is that of "
+                        f"{' and '.join(partners)} ({CANDIDATES[n].note})")
             continue
         free.append(n)
         basis = np.hstack([basis, col[:, None]])
@@ -583,7 +592,8 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
         moved = -np.linalg.lstsq(jf, jac0[:, idx[n]], rcond=None)[0]
         for i, m in enumerate(free):
             leverage[m][n] = round(float(moved[i]), 4)
-    warnings = []
+    warnings = [f"the sessions excite too little to fit {n}; it keeps the model's {nominal[n]:.5g} {CANDIDATES[n].unit}"
+                for n in _MOTOR_TERMS if n in fixed]
     lo, hi = 0.25, 4.0
     for i, n in enumerate(free):
         if abs(x[i] - lo) < 1e-3 or abs(x[i] - hi) < 1e-3:
