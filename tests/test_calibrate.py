@@ -8,6 +8,7 @@ the real model through `mujoco.sysid`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import types
@@ -29,6 +30,8 @@ from twin.calibrate import (
 from twin.errors import TwinError
 from twin.excite import excitation
 from twin.model import load_robot
+from twin.scenario import load_scenario
+from twin.sim import Simulation
 
 WHEEL_MAX = 9.9
 NOMINAL = {"motor_resistance_ohm": 4.04517, "motor_constant_nm_a": 0.0114613, "rotor_armature_kgm2": 1.5e-6,
@@ -154,6 +157,19 @@ def test_fixed_values_off_move_the_scale_not_k(tmp_path):
     out = tmp_path / "calibrated.xml"
     write_calibrated(cal, out)
     assert closed_loop_check(out, session).angle_rms_counts < 0.5
+    # and on a fresh 60 s hypotrochoid under the Lyapunov law (the shadow test,
+    # here in twin sim): the calibrated twin stays within the 1 mm target of the robot,
+    # the nominal one does not
+    sc = load_scenario("hypotrochoid")
+
+    def path(model):
+        log = Simulation(dataclasses.replace(sc, model=str(model), duration_s=60.0)).run().log
+        return np.column_stack([log["x"], log["y"]])
+
+    robot = path(tmp_path / "hidden.xml")
+    calibrated = np.linalg.norm(path(out) - robot, axis=1).max()
+    nominal = np.linalg.norm(path("scene") - robot, axis=1).max()
+    assert calibrated < 1e-3 < 5e-3 < nominal
 
 
 @pytest.mark.slow
