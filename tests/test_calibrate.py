@@ -23,6 +23,7 @@ from twin.calibrate import (
     Recording,
     calibrate,
     closed_loop_check,
+    predict_open_loop,
     record,
     write_calibrated,
     write_model,
@@ -187,6 +188,34 @@ def test_in_place_and_steady_sessions(tmp_path):
     cal = calibrate(steady)
     assert "rotor_armature_kgm2" in cal.fixed
     assert any("excite too little to fit rotor_armature_kgm2" in w for w in cal.warnings)
+
+
+@pytest.mark.slow
+def test_two_sessions_fit_together(tmp_path):
+    hidden = _hidden(5, ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2"))
+    write_model(hidden, tmp_path / "hidden.xml")
+    straight = record(excitation(15.0, wheel_speed_max_rad_s=WHEEL_MAX), 15.0, model=tmp_path / "hidden.xml",
+                      name="straight")
+    spin = record(excitation(10.0, wheel_speed_max_rad_s=WHEEL_MAX, in_place=True), 10.0,
+                  model=tmp_path / "hidden.xml", name="spin")
+    cal = calibrate([straight, spin])
+    assert cal.sessions == ("straight", "spin")
+    for n in ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2"):
+        assert abs(cal.values[n] / hidden[n] - 1) < 0.05, n
+    out = tmp_path / "calibrated.xml"
+    write_calibrated(cal, out)
+    assert "session straight, spin" in (tmp_path / "calibrated_diffbot.xml").read_text()
+    # the data and the fit drawn over each other: the calibrated prediction is the data
+    before, after = predict_open_loop("scene", spin), predict_open_loop(out, spin)
+    counts = spin.encoder_cpr / (2 * math.pi)
+    assert np.abs(after - spin.angles_rad()).max() * counts < 2 < 10 < np.abs(before - spin.angles_rad()).max() * counts
+
+
+def test_a_session_starting_in_motion_is_refused(nominal_session):
+    s, k = nominal_session, 600  # 3 s in: on the forward ramp
+    moving = Recording("moving", s.time_s[k:], s.duty[k:], s.counts[k:], s.encoder_cpr, s.supply_voltage_v)
+    with pytest.raises(CalibrationError, match="starts with the wheels turning"):
+        calibrate(moving)
 
 
 def test_all_free_reports_the_valley(nominal_session):

@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 import mujoco
+import mujoco.rollout
 import numpy as np
 
 import models
@@ -253,7 +254,12 @@ MIN_DUTY = 0.1
 
 
 def _check_excitation(rec: Recording) -> None:
-    travel = np.max(np.ptp(rec.counts, axis=0)) / rec.encoder_cpr
+    if np.any(rec.counts[1] != rec.counts[0]):
+        # the fit starts each recording from the home keyframe, wheels still: a session
+        # that starts in motion would be fitted from the wrong state
+        raise CalibrationError(f"session '{rec.name}' starts with the wheels turning; calibrate from rest")
+    # total travel, both ways: a back-and-forth session excites however little it nets
+    travel = float(np.max(np.sum(np.abs(np.diff(rec.counts, axis=0)), axis=0))) / rec.encoder_cpr
     duty = float(np.max(np.abs(rec.duty)))
     if travel < MIN_TRAVEL_REV or duty < MIN_DUTY:
         raise CalibrationError(
@@ -716,6 +722,22 @@ def write_calibrated(cal: Calibration, out: str | Path) -> list[Path]:
               f"  residual {cal.rms_counts_before:.4g} -> {cal.rms_counts_after:.4g} encoder counts RMS. "
               f"Fixed at the source's values: {', '.join(cal.fixed) or 'none'}.")
     return write_model({n: cal.values[n] for n in cal.free}, out, model=cal.model_path, notes=notes, header=header)
+
+
+def predict_open_loop(model: str | Path, rec: Recording) -> np.ndarray:
+    """(n, 2) wheel angles in rad that `model` gives under the recorded voltages, as the
+    fit sees them (from rest, the recording's first angles): for drawing the data and a
+    fit over each other, before and after."""
+    robot = load_robot(model)
+    m = robot.model
+    n_phys = divides(rec.period_s, float(m.opt.timestep))
+    if n_phys is None:
+        raise CalibrationError(f"recording '{rec.name}': its tick must be a whole number of the model's steps")
+    volts = np.repeat(rec.duty[:-1] * rec.supply_voltage_v, n_phys, axis=0)
+    state, _ = mujoco.rollout.rollout(m, mujoco.MjData(m), _initial_state(m, rec), volts)
+    rows = np.arange(1, len(rec.time_s)) * n_phys - 1
+    q = state[0][rows][:, [1 + robot.left.qpos, 1 + robot.right.qpos]]
+    return np.vstack([rec.angles_rad()[:1], q])
 
 
 # -- recording the twin, and checking a fit closed-loop ------------------------------
