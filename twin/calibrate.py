@@ -195,7 +195,8 @@ class Recording:
     """One session, one row per firmware tick (see the module's timing convention).
 
     time_s (n,) s, evenly spaced at the firmware period; duty (n, 2) in [-1, 1], left
-    then right; counts (n, 2) integer encoder counts; setpoint_rad_s (n, 2), optional,
+    then right; counts (n, 2) integer encoder counts, unwrapped (the telemetry's i32
+    counters wrap; this takes them continuous); setpoint_rad_s (n, 2), optional,
     the wheel-speed setpoints in force at each tick (needed only by closed_loop_check)."""
 
     name: str
@@ -408,6 +409,11 @@ class _Problem:
         return fn
 
 
+#: the box every fitted value stays in, as multiples of its nominal: a quarter to four
+#: times covers any unit of a motor class and tells a fit that runs off from one that fits
+_BOUNDS = (0.25, 4.0)
+
+
 def _params(sysid, nominal: dict[str, float], names: Sequence[str], free: Sequence[str]):
     """A ParameterDict of multipliers on the nominal values: well scaled whatever the
     units (armature 1e-6, resistance 4), and the intervals come out relative."""
@@ -417,7 +423,7 @@ def _params(sysid, nominal: dict[str, float], names: Sequence[str], free: Sequen
 
         def modifier(s, p, _c=c, _nom=nominal[n]):
             _c.write(s, float(p.value[0]) * _nom)
-        pd.add(sysid.Parameter(n, 1.0, 0.25, 4.0, frozen=n not in free, modifier=modifier))
+        pd.add(sysid.Parameter(n, 1.0, *_BOUNDS, frozen=n not in free, modifier=modifier))
     return pd
 
 
@@ -600,7 +606,7 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
             leverage[m][n] = round(float(moved[i]), 4)
     warnings = [f"the sessions excite too little to fit {n}; it keeps the model's {nominal[n]:.5g} {CANDIDATES[n].unit}"
                 for n in _MOTOR_TERMS if n in fixed]
-    lo, hi = 0.25, 4.0
+    lo, hi = _BOUNDS
     for i, n in enumerate(free):
         if abs(x[i] - lo) < 1e-3 or abs(x[i] - hi) < 1e-3:
             warnings.append(f"{n} stopped at its bound ({x[i]:g} x nominal): the model cannot match the session")
