@@ -293,6 +293,18 @@ def test_a_torn_recording_is_refused():
         Recording("short", np.arange(100) * 0.005, np.zeros((99, 2)), np.zeros((100, 2)), 6400, 12.0)
 
 
+def test_telemetry_counters_and_clock_unwrap(nominal_session):
+    s = nominal_session
+    # as a robot's i32 counters and u32 microsecond clock would carry them, near the wrap
+    wrap32 = lambda a, off: ((a + off + (1 << 31)) % (1 << 32)) - (1 << 31)  # noqa: E731
+    us = (np.round(s.time_s * 1e6).astype(np.int64) + (1 << 32) - 1000) % (1 << 32)
+    rec = Recording.from_telemetry("t", us, wrap32(s.counts[:, 0], (1 << 31) - 5000),
+                                   wrap32(s.counts[:, 1], -(1 << 31) + 100), s.duty[:, 0], s.duty[:, 1],
+                                   encoder_cpr=6400, supply_voltage_v=12.0)
+    assert np.allclose(rec.time_s, s.time_s)
+    assert np.array_equal(np.diff(rec.counts, axis=0), np.diff(s.counts, axis=0))
+
+
 def test_a_session_of_another_encoder_is_refused(nominal_session):
     other = Recording("other", nominal_session.time_s, nominal_session.duty, nominal_session.counts, 3436, 12.0)
     with pytest.raises(CalibrationError, match="3436 counts per revolution"):

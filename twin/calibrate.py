@@ -234,6 +234,24 @@ class Recording:
         object.__setattr__(self, "duty", np.asarray(self.duty, dtype=float))
         object.__setattr__(self, "counts", np.asarray(self.counts, dtype=np.int64))
 
+    @classmethod
+    def from_telemetry(cls, name: str, robot_time_us, counts_left, counts_right, duty_left, duty_right, *,
+                       encoder_cpr: int, supply_voltage_v: float, setpoint_rad_s=None) -> Recording:
+        """A recording from TELEMETRY fields as the protocol carries them, one frame per
+        firmware tick: the robot's clock in us, its wrapping i32 counters, its duties."""
+        t = np.asarray(robot_time_us, dtype=np.int64)
+        if t.ndim != 1 or t.size < 3:
+            raise CalibrationError(f"recording '{name}': need at least 3 telemetry frames, got {t.size}")
+        # the robot's u32 microsecond clock wraps after 71 minutes: unwrap as the counters
+        t = np.concatenate([[0], np.cumsum(np.diff(t) % (1 << 32))])
+        counts = []
+        for c in (counts_left, counts_right):
+            c = np.asarray(c, dtype=np.int64)
+            step = (np.diff(c) + (1 << 31)) % (1 << 32) - (1 << 31)
+            counts.append(np.concatenate([[c[0]], c[0] + np.cumsum(step)]))
+        return cls(name, t * 1e-6, np.column_stack([duty_left, duty_right]), np.column_stack(counts),
+                   encoder_cpr, supply_voltage_v, setpoint_rad_s=setpoint_rad_s)
+
     @property
     def period_s(self) -> float:
         return float(self.time_s[1] - self.time_s[0])
