@@ -77,7 +77,7 @@ def load_library() -> ctypes.CDLL:
         "fw_init": (ctypes.c_int, [st, ctypes.POINTER(_Config)]),
         "fw_reset": (None, [st]),
         "fw_rx_bytes": (ctypes.c_size_t, [st, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_uint64]),
-        "fw_rx_overrun": (None, [st, ctypes.c_uint32]),
+        "fw_overrun": (None, [st, ctypes.c_uint32]),
         "fw_tick": (None, [st, ctypes.c_int32, ctypes.c_int32, ctypes.c_uint64, f32p, f32p]),
         "fw_command": (None, [st, ctypes.c_float, ctypes.c_float, ctypes.c_uint8, ctypes.c_uint64]),
         "fw_set_gains": (ctypes.c_uint8, [st, ctypes.c_float, ctypes.c_float, ctypes.c_float]),
@@ -242,9 +242,9 @@ class CFirmware:
         """Make the next tick a telemetry tick (after a boot sample that is not a tick)."""
         self._lib.fw_sync_telemetry(self._st)
 
-    def rx_overrun(self, n: int) -> None:
-        """The board lost n received bytes: counted in TELEMETRY's overruns."""
-        self._lib.fw_rx_overrun(self._st, n)
+    def overrun(self, n: int = 1) -> None:
+        """The board lost n received bytes, or n frames it could not send: TELEMETRY's overruns."""
+        self._lib.fw_overrun(self._st, n)
 
     @property
     def streaming(self) -> bool:

@@ -274,7 +274,7 @@ uint32_t fw_dropped_frames(const fw_state_t *fw) {
     return s->oversize + s->cobs_errors + s->crc_failures + s->version_mismatch + s->unknown_type + s->bad_length;
 }
 
-uint32_t fw_overruns(const fw_state_t *fw) { return fw->rx_overruns + fw->tx_overruns; }
+uint32_t fw_overruns(const fw_state_t *fw) { return fw->board_overruns + fw->tx_overruns; }
 
 int fw_send_telemetry(fw_state_t *fw, uint64_t now_us) {
     uint8_t p[LEN_TELEMETRY];
@@ -498,7 +498,7 @@ size_t fw_rx_bytes(fw_state_t *fw, const uint8_t *buf, size_t n, uint64_t now_us
     return frames;
 }
 
-void fw_rx_overrun(fw_state_t *fw, uint32_t n) { fw->rx_overruns += n; }
+void fw_overrun(fw_state_t *fw, uint32_t n) { fw->board_overruns += n; }
 
 /* -- set up and accessors ------------------------------------------------------------ */
 

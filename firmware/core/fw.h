@@ -115,7 +115,7 @@ typedef struct {
     uint16_t telemetry_phase;    /* ticks until the next TELEMETRY, modulo telemetry_every */
     uint32_t stale_commands;
     uint32_t commands_applied;
-    uint32_t rx_overruns;        /* bytes the board lost to its full receive buffer */
+    uint32_t board_overruns;     /* bytes or frames the board lost (fw_overrun) */
     uint32_t tx_overruns;        /* frames that did not fit the transmit buffer */
     fw_rx_stats_t rx;
 
@@ -148,8 +148,9 @@ void fw_reset(fw_state_t *fw);
  * Returns the number of frames accepted. */
 size_t fw_rx_bytes(fw_state_t *fw, const uint8_t *buf, size_t n, uint64_t now_us);
 
-/* The board lost n received bytes (its buffer was full): counted in `overruns`. */
-void fw_rx_overrun(fw_state_t *fw, uint32_t n);
+/* The board lost n received bytes to its full buffer, or n frames it could not put on
+ * the line: counted in TELEMETRY's `overruns`, which the protocol defines as both. */
+void fw_overrun(fw_state_t *fw, uint32_t n);
 
 /* One timer period: sample the encoders, the watchdog, both PIDs, and on telemetry
  * ticks (while streaming) a TELEMETRY frame queued for transmit. */

@@ -1,0 +1,134 @@
+"""Software in the loop: the emulator with the C reference firmware in place of the Python one.
+
+    emu = SilEmulator(load_scenario("hypotrochoid"), EmulatorOptions(speed=5.0))
+    print("PORT", emu.port.path)             # the same pty, the same host, another firmware
+    emu.run()
+
+What changes against `hil.emulator.Emulator`: the MuJoCo plant still gives the encoder
+counts and takes the duties, but the wheel PIDs, the watchdog, the ARM latch, the
+sequence window and the framing are the C core's (`hil.cfirmware.CFirmware`, built from
+firmware/core). Bytes from the port go to the C core as they arrive (a UART receive
+interrupt); after every received chunk and every tick, the bytes the C core queued go to
+the port (its transmit interrupt). The C core decides when TELEMETRY goes out and what
+it says; this module only relays, applying the emulator's fault options to the frames
+on their way out (`drop`, `corrupt` on TELEMETRY; `latency_ms`, `jitter_ms`,
+`silent_at_s`, `garbage_at_s` on all) and in (`drop`, `corrupt`), as the Python
+emulator does, so the HIL tests run against either.
+
+A Python `hil.protocol.Decoder` reads the same incoming bytes beside the C core, for the
+emulator's report (frames, sequence gaps); the counts the robot reports in TELEMETRY are
+the C core's own. Raises `hil.cfirmware.CFirmwareUnavailable` (one line) where no C
+compiler is present, before any port is opened.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+from cobs import cobs
+
+from twin.plant import Plant
+from twin.scenario import Scenario
+
+from . import protocol as P
+from .cfirmware import CFirmware, load_library
+from .emulator import Emulator, EmulatorOptions, PortGone, RawPort, _flip_nonzero
+
+
+class _BoardFirmware(CFirmware):
+    """The C core on a board whose UART sends what the core queued right after each tick."""
+
+    def __init__(self, *args, on_transmit: Callable[[bytes], None], **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._on_transmit = on_transmit
+
+    def tick(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
+        duties = super().tick(counts_left, counts_right, now_s=now_s)
+        if self._lib.fw_tx_pending(self._st):
+            self._on_transmit(self.transmit())
+        return duties
+
+
+class SilEmulator(Emulator):
+    """`Emulator` with the C core as its firmware and its protocol engine."""
+
+    def __init__(self, scenario: Scenario, options: EmulatorOptions, *, port: RawPort | None = None) -> None:
+        load_library()  # no compiler: one line, and no port opened for nothing
+        super().__init__(scenario, options, port=port)
+        sc = scenario
+        self.firmware = _BoardFirmware(self.firmware.config, telemetry_rate_hz=self.telemetry_rate_hz,
+                                       wheel_limit_rad_s=self.wheel_limit, on_transmit=self._relay)
+        self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
+        self.plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
+        # the reset's encoder sample is not a timer tick: TELEMETRY on the ticks k = 0, N, 2N
+        # of the run loop, where the Python emulator sends it
+        self.firmware.sync_telemetry()
+        # `streaming` stays False: the base loop's TELEMETRY is the Python firmware's; the
+        # C core queues its own after each tick, and _BoardFirmware relays it
+
+    # input: bytes to the C core --------------------------------------------------------
+
+    def _service_port(self, t: float) -> None:
+        if self.port_gone_at is not None:
+            if self.port.device_path is not None and self.port.reopen():
+                self.port_gone_at = None
+                self.decoder = P.Decoder()
+            return
+        try:
+            data = self.port.read()
+        except PortGone:
+            self._lost(t)
+            return
+        if not data:
+            return
+        if self.options.drop or self.options.corrupt:
+            data = self._fault_incoming(data)
+        for frame in self.decoder.feed(data):
+            self.rx_seq.saw(frame.seq)
+        fw = self.firmware
+        fw.receive(data, t)
+        c = self.counters
+        c.crc_failures, c.stale = fw.dropped_frames, fw.stale_commands
+        if self.armed_at_s is None and fw.arm_seen:
+            self.armed_at_s = t
+            # the scenario's disturbances run on the session's clock, from the first arming
+            self.plant.schedule([replace(d, start_s=d.start_s + t) for d in self.scenario.disturbances])
+        self._relay(fw.transmit())
+
+    # output: the C core's frames to the port ---------------------------------------------
+
+    def _relay(self, data: bytes) -> None:
+        if not data or self.port_gone_at is not None:
+            return
+        for run in data.split(b"\x00"):
+            if not run:
+                continue
+            if self._silent():
+                continue
+            wire = b"\x00" + run + b"\x00"
+            body = cobs.decode(run)
+            if body[1] == P.Telemetry.TYPE:
+                self._relay_telemetry(wire, int.from_bytes(body[2:4], "little"))
+            else:
+                self._out(wire)
+
+    def _relay_telemetry(self, wire: bytes, seq: int) -> None:
+        inj, opt = self.counters.injected, self.options
+        inj.telemetry_sent += 1
+        if opt.drop and self.rng.random() < opt.drop:
+            inj.dropped += 1
+            inj.dropped_out_seqs.append(seq)
+            return
+        if opt.corrupt and self.rng.random() < opt.corrupt:
+            inj.corrupted += 1
+            inj.corrupted_out_seqs.append(seq)
+            wire = b"\x00" + _flip_nonzero(bytearray(wire[1:-1]), self.rng) + b"\x00"
+        self._out(wire)
+
+    def _write(self, wire: bytes) -> None:
+        before = self.counters.overruns
+        super()._write(wire)
+        if self.counters.overruns != before:
+            self.firmware.overrun(self.counters.overruns - before)  # the core reports it, as a robot would
+
