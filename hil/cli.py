@@ -81,6 +81,8 @@ def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
     g.add_argument("--close-at", type=float, metavar="S",
                    help="close the port and exit S seconds after the first arming")
     g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
+    g.add_argument("--firmware", choices=("python", "c"), default="python",
+                   help="the robot's firmware: the Python one, or the C reference firmware (needs cc)")
 
 
 def register(sub) -> None:
@@ -148,6 +150,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                            drop=args.drop, corrupt=args.corrupt, latency_ms=args.latency_ms,
                            jitter_ms=args.jitter_ms, silent_at_s=args.silent_at, close_at_s=args.close_at,
                            garbage_at_s=args.garbage_at, seed=args.seed)
+    if args.firmware == "c":
+        from .sil import SilEmulator as Emulator  # the C core in place of the Python firmware
     try:
         emu = Emulator(scenario, opts, port=port)
     except ValueError as e:
@@ -171,7 +175,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
 
 def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "twin.cli", "emulate", args.scenario, "--speed", repr(args.speed),
-           "--seed", str(args.seed)]
+           "--seed", str(args.seed), "--firmware", args.firmware]
     for s in args.set:
         cmd += ["--set", s]
     cmd.append("--json")  # its report of what it injected, for the summary
