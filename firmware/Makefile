@@ -11,6 +11,14 @@ BUILD = build
 CORE = core/fw.c
 CORE_H = core/fw.h core/fw_limits.h
 
+AVR_CC = avr-gcc
+AVR_MCU = atmega328p
+# FW_TX_CAP 128: a TELEMETRY and an INFO at once, in 128 of the 2048 bytes of RAM
+AVR_CFLAGS = -mmcu=$(AVR_MCU) -DF_CPU=16000000UL -DFW_TX_CAP=128 -std=c99 -Os -Wall -Wextra -Werror \
+	-ffunction-sections -fdata-sections -Wl,--gc-sections
+BOARD = arduino/diffbot_fw/board_328p.c
+BOARD_H = arduino/diffbot_fw/board_328p.h
+
 .PHONY: all host avr avr-timing clean
 all: host
 
@@ -19,6 +27,22 @@ host: $(BUILD)/host/libdiffbot_fw.so
 $(BUILD)/host/libdiffbot_fw.so: $(CORE) $(CORE_H)
 	@mkdir -p $(@D)
 	$(CC) $(CFLAGS_HOST) -shared -o $@ $(CORE)
+
+avr: $(BUILD)/avr/diffbot_fw.elf
+	avr-size -C --mcu=$(AVR_MCU) $<
+
+$(BUILD)/avr/diffbot_fw.elf: $(BOARD) $(BOARD_H) $(CORE) $(CORE_H)
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) -o $@ $(BOARD) $(CORE)
+	avr-objcopy -O ihex -R .eeprom $@ $(@D)/diffbot_fw.hex
+
+$(BUILD)/avr/timing_328p.elf: arduino/timing/timing_328p.c $(BOARD) $(BOARD_H) $(CORE) $(CORE_H)
+	@mkdir -p $(@D)
+	$(AVR_CC) $(AVR_CFLAGS) -DBOARD_NO_MAIN -o $@ arduino/timing/timing_328p.c $(BOARD) $(CORE)
+
+# the harness prints one line of name=cycles on its UART, which simavr shows, then stops
+avr-timing: $(BUILD)/avr/timing_328p.elf
+	simavr -m $(AVR_MCU) -f 16000000 $<
 
 clean:
 	rm -rf $(BUILD)
