@@ -314,8 +314,11 @@ void fw_tick(fw_state_t *fw, int32_t counts_l, int32_t counts_r, uint64_t now_us
         fw->prev_counts[0] = counts_l;
         fw->prev_counts[1] = counts_r;
     }
-    /* rule 2: only applied COMMANDs feed the watchdog; strictly longer than watchdog_us */
-    if (fw->armed && (!fw->have_last_command || now_us - fw->last_command_us > fw->cfg.watchdog_us)) {
+    /* rule 2: only applied COMMANDs feed the watchdog; strictly longer than watchdog_us.
+     * A command stamped after this tick's time (a board that reads the clock for the
+     * UART later than for the timer) has waited no time at all, not 2^64 us */
+    if (fw->armed && (!fw->have_last_command ||
+                      (now_us > fw->last_command_us && now_us - fw->last_command_us > fw->cfg.watchdog_us))) {
         fw->watchdog_tripped = 1;
         disarm(fw);
     }

@@ -1,0 +1,377 @@
+"""The C reference firmware (firmware/core) against the protocol document and the Python firmware.
+
+Built for this host with its C compiler (`hil.cfirmware`); every test here skips, saying
+so, where there is none. Real bytes, real ptys, real MuJoCo; nothing is mocked.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import struct
+
+import numpy as np
+import pytest
+from cobs import cobs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil import protocol as P
+from twin.firmware import Firmware, FirmwareConfig
+
+try:
+    from hil.cfirmware import CFirmware, CFirmwareUnavailable, load_library
+
+    LIB = load_library()
+except CFirmwareUnavailable as e:  # no cc: the module says why and runs nothing
+    pytest.skip(f"{e} (.ci/run installs it)", allow_module_level=True)
+
+from test_fuzz import _mutate
+from test_protocol import _parse_doc_examples
+
+F32 = np.float32
+
+
+def c_cobs_decode(run: bytes) -> bytes | None:
+    buf = (ctypes.c_uint8 * max(1, len(run))).from_buffer_copy(run or b"\0")
+    n = LIB.fw_cobs_decode(buf, len(run))
+    return None if n < 0 else bytes(buf[:n])
+
+
+def c_cobs_encode(body: bytes) -> bytes:
+    out = (ctypes.c_uint8 * (len(body) + 2))()
+    n = LIB.fw_cobs_encode(body, len(body), out)
+    return bytes(out[:n])
+
+
+def frames(data: bytes) -> list[P.Frame]:
+    """Everything the C core sent, through the Python decoder, which must take all of it."""
+    dec = P.Decoder()
+    out = dec.feed(data)
+    assert dec.stats.resyncs == 0 and dec.buffered == 0, dec.stats
+    return out
+
+
+# -- framing and the document's example frames ---------------------------------------------
+
+
+def test_crc_cobs_and_layout_hash_are_the_protocols():
+    assert LIB.fw_crc16(b"123456789", 9) == 0x29B1
+    fw = CFirmware(FirmwareConfig())
+    fw.receive(P.encode(P.Hello(P.LAYOUT_HASH), 0), now_s=0.0)
+    (info,) = frames(fw.transmit())
+    assert info.message.layout_hash == P.LAYOUT_HASH
+    rng = np.random.default_rng(5)
+    for n in [0, 1, 2, 53, 54, 253, 254]:
+        for _ in range(20):
+            body = rng.integers(0, 3, n, dtype=np.uint8).tobytes()  # many zeros
+            assert c_cobs_encode(body) == cobs.encode(body)
+            assert c_cobs_decode(cobs.encode(body)) == body
+
+
+def test_the_documents_example_frames_decode_and_the_answers_are_the_documents_bytes():
+    ex = {name: (kv, body, wire) for name, kv, body, wire in _parse_doc_examples()}
+    for _name, (_kv, body, wire) in ex.items():
+        assert c_cobs_decode(wire[1:-1]) == body and c_cobs_encode(body) == wire[1:-1]
+        fw = CFirmware(FirmwareConfig())
+        assert fw.receive(wire, now_s=0.0) == 1  # every type is a valid frame to the decoder
+    fw = CFirmware(FirmwareConfig(), telemetry_rate_hz=100)
+    fw.receive(ex["HELLO"][2], now_s=0.0)
+    (info,) = frames(fw.transmit())
+    assert info.seq == 0 and info.message.encoder_cpr == 6400 and info.message.firmware_rate_hz == 200
+    assert info.message.telemetry_rate_hz == 100 and info.message.watchdog_ms == 200
+    assert info.message.kp == F32(0.0127) and info.message.ki == F32(0.1573)
+    fw.receive(ex["COMMAND"][2], now_s=0.001)
+    assert fw.setpoint_rad_s == [1.5, -0.75] and fw.armed and fw.commands_applied == 1
+    # the robot's answers, byte for byte as the document prints them: GAINS_ACK seq 1
+    # (after INFO's seq 0) to SET_GAINS seq 2, and PONG seq 2 at robot time 5 s
+    fw.receive(ex["SET_GAINS"][2], now_s=0.002)
+    assert fw.transmit() == ex["GAINS_ACK"][2]
+    fw.receive(ex["PING"][2], now_s=5.0)
+    assert fw.transmit() == ex["PONG"][2]
+    assert fw.rx_stats["frames"] == 4 and fw.dropped_frames == 0
+
+
+def test_telemetry_carries_the_tick_and_the_counters():
+    fw = CFirmware(FirmwareConfig(), telemetry_rate_hz=100)
+    fw.receive(P.encode(P.Hello(P.LAYOUT_HASH), 0), now_s=0.0)
+    fw.transmit()
+    fw.tick(0, 0, now_s=0.0)  # a telemetry tick: the first after init
+    fw.receive(P.encode(P.Command(1.0, float("nan"), P.ENABLE | P.ARM), 5), now_s=0.001)
+    fw.receive(P.encode(P.Command(1.0, 1.0, P.ENABLE), 5), now_s=0.002)  # stale
+    fw.receive(b"\x00\x05\x01\x02\x03\x00", now_s=0.003)  # short
+    fw.tick(7, -3, now_s=0.005)  # not a telemetry tick
+    fw.tick(2**31 - 1 + 10, -20, now_s=0.010)  # counts past the i32 wrap
+    tel = [f.message for f in frames(fw.transmit()) if isinstance(f.message, P.Telemetry)]
+    assert len(tel) == 2
+    t = tel[1]
+    assert t.robot_time_us == 10_000 and t.counts_left == -(2**31) + 9 and t.counts_right == -20
+    assert t.last_command_seq == 5 and t.stale_commands == 1 and t.crc_failures == 1
+    assert t.status & P.STATUS_ARMED and t.status & P.STATUS_COMMAND_REJECTED
+    assert t.w_left == fw.measured_rad_s[0] and t.duty_left == fw.duty[0] and t.duty_right == fw.duty[1]
+    assert fw.setpoint_rad_s == [0.0, 0.0]  # the NaN pair: both wheels stop
+    fw.tick(0, 0, now_s=0.015)
+    fw.tick(0, 0, now_s=0.020)
+    (t2,) = [f.message for f in frames(fw.transmit())]
+    assert not t2.status & P.STATUS_COMMAND_REJECTED  # reported once, then cleared
+
+
+# -- fuzzing: the same corpus as hil/protocol.py's, counts held to the Python decoder's --------
+
+
+def _corpus(total: int, seed: int = 2026) -> bytes:
+    """test_fuzz.test_seeded_stress's stream: valid frames, mutated frames, garbage."""
+    rng = np.random.default_rng(seed)
+    msgs = list(P.MESSAGES.values())
+    chunks, fed = [], 0
+    while fed < total:
+        r = rng.random()
+        cls = msgs[int(rng.integers(0, len(msgs)))]
+        vals = []
+        for code in cls.LAYOUT.format.lstrip("<"):
+            if code == "f":
+                vals.append(float(np.float32(rng.normal(0, 100))))
+            else:
+                size = struct.calcsize(code)
+                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
+                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
+        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
+        if r < 0.5:
+            piece = wire
+        elif r < 0.8:
+            piece = _mutate(wire, rng)
+        else:
+            piece = rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
+        chunks.append(piece)
+        fed += len(piece)
+    return b"".join(chunks)
+
+
+def _feed_both(stream: bytes, rng) -> tuple[CFirmware, P.Decoder, int]:
+    fw = CFirmware(FirmwareConfig(), telemetry_rate_hz=100)
+    dec = P.Decoder()
+    sent = bytearray()
+    i, t = 0, 0.0
+    while i < len(stream):
+        n = int(rng.integers(1, 4096))
+        fw.receive(stream[i:i + n], now_s=t)
+        dec.feed(stream[i:i + n])
+        fw.tick(int(t * 1000), -int(t * 1000), now_s=t)
+        sent += fw.transmit()
+        i += n
+        t += 0.005
+    return fw, dec, len(frames(bytes(sent)))
+
+
+def test_the_fuzz_corpus_through_the_c_core_counts_as_the_python_decoder_does(request):
+    total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
+    stream = _corpus(total)
+    fw, dec, n_sent = _feed_both(stream, np.random.default_rng(7))
+    assert fw.rx_stats == dec.stats.as_dict()
+    assert fw.rx_stats["frames"] > 1000 and fw.rx_stats["cobs_errors"] > 100 and fw.rx_stats["oversize"] > 0
+    s = dec.stats
+    assert fw.dropped_frames == (s.oversize + s.cobs_errors + s.crc_failures + s.version_mismatch + s.unknown_type
+                                 + s.bad_length)
+    assert n_sent > 100  # it answered (INFO, GAINS_ACK, PONG, TELEMETRY), all of it well-formed
+    print(f"\nC fuzz: {len(stream)} bytes, counts equal to the Python decoder's: {fw.rx_stats}")
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=600), cuts=st.lists(st.integers(1, 80), max_size=20))
+def test_any_bytes_in_any_chunking_count_as_the_python_decoder_does(data, cuts):
+    fw = CFirmware(FirmwareConfig())
+    dec = P.Decoder()
+    i = 0
+    for c in [*cuts, len(data)]:
+        fw.receive(data[i:i + c], now_s=0.0)
+        dec.feed(data[i:i + c])
+        i += c
+    assert fw.rx_stats == dec.stats.as_dict()
+    frames(fw.transmit())
+
+
+def test_every_single_byte_value_stream_and_a_frame_after():
+    fw = CFirmware(FirmwareConfig())
+    dec = P.Decoder()
+    for b in range(256):
+        fw.receive(bytes([b]) * 1000, now_s=0.0)
+        dec.feed(bytes([b]) * 1000)
+    fw.transmit()
+    fw.receive(P.encode(P.Ping(token=42), 1), now_s=0.0)
+    dec.feed(P.encode(P.Ping(token=42), 1))
+    (pong,) = frames(fw.transmit())
+    assert pong.message.token == 42 and fw.rx_stats == dec.stats.as_dict()
+
+
+# -- the wheel PID: the Python firmware's duties, to f32 rounding ----------------------------
+
+
+def _drive(fws, n_ticks: int, seed: int, *, kd: float = 0.0):
+    """The same counts, commands and times into each firmware; their duties per tick.
+
+    The counts come from a first-order wheel driven by the Python firmware's own duty,
+    so the loop visits saturation, reversals and the anti-windup clamp; setpoints are
+    f32 values, as they arrive over the wire."""
+    rng = np.random.default_rng(seed)
+    rate = 200.0
+    out = np.zeros((n_ticks, len(fws), 2))
+    sat = np.zeros((n_ticks, len(fws), 2), dtype=bool)
+    pos = np.zeros(2)
+    w = np.zeros(2)
+    sp = (0.0, 0.0)
+    for k in range(n_ticks):
+        t = k / rate
+        if k % 400 == 0:  # 2 s steps: the integral (0.7 s) reaches the clamp on the big ones
+            sp = tuple(float(F32(x)) for x in rng.uniform(-14, 14, 2))
+        if k % 20 == 0:  # the host's commands, at 10 Hz
+            for fw in fws:
+                fw.command(sp[0], sp[1], now_s=t + 0.001)
+        if k == n_ticks // 2:  # a blocked wheel: the clamp's case
+            w[:] = 0.0
+        counts = [math.floor(p * 6400 / (2 * math.pi)) for p in pos]
+        for j, fw in enumerate(fws):
+            out[k, j] = fw.tick(counts[0], counts[1], now_s=t)
+            sat[k, j] = fw.saturated
+        duty = out[k, 0]
+        w += (duty * 10.4 - w) * (1 / rate) / 0.05  # 10.4 rad/s at full duty, 50 ms
+        if n_ticks // 2 <= k < n_ticks // 2 + 300:
+            w[:] = 0.0
+        pos += w / rate
+    return out, sat
+
+
+def test_duties_equal_the_python_firmwares_to_f32_rounding():
+    """Tolerance: the C core rounds each operation to f32 (2^-24 relative), the Python
+    to f64. The integral carries its rounding from tick to tick, at most half an f32 ulp
+    of a value under 2 (2^-23) a tick; the other terms are rounded afresh each tick (a
+    few 2^-23). So after n ticks |duty_C - duty_py| <= (n + 4) 2^-23, a worst case; the
+    typical difference (a random walk) is far smaller, and is printed."""
+    for kd in (0.0, 0.002):
+        cfg = FirmwareConfig(kd=kd)
+        out, sat = _drive([Firmware(cfg), CFirmware(cfg)], 4000, seed=3, kd=kd)
+        diff = np.abs(out[:, 0] - out[:, 1])
+        n = np.arange(1, len(out) + 1)[:, None]
+        bound = (n + 4) * 2.0**-23
+        assert np.all(diff <= bound), (kd, np.argmax(np.max(diff - bound, axis=1)))
+        saturating = np.abs(out[:, 0]) >= 1.0
+        assert saturating.sum() > 100 and (~saturating).sum() > 100  # both regimes visited
+        clear = np.abs(np.abs(out[:, 0]) - 1.0) > 1e-4  # away from the limit, the flags agree
+        assert np.array_equal(sat[:, 0][clear], sat[:, 1][clear])
+        print(f"\nkd={kd}: max |duty_C - duty_py| {diff.max():.2e} over {len(out)} ticks "
+              f"(bound {bound[-1, 0]:.1e}), median {np.median(diff):.1e}")
+
+
+class _F32Firmware:
+    """twin/firmware.py + controllers/pid.py's arithmetic in numpy float32: the C core's
+    claimed operations and order. Only what this test drives: armed, no watchdog trip."""
+
+    def __init__(self, cfg: FirmwareConfig) -> None:
+        self.kp, self.ki, self.kd = F32(cfg.kp), F32(cfg.ki), F32(cfg.kd)
+        self.dt = F32(1.0) / F32(cfg.rate_hz)
+        self.k = F32(6.28318530717958647692) / F32(cfg.encoder_cpr) * F32(cfg.rate_hz)
+        self.sp = [F32(0), F32(0)]
+        self.meas = [F32(0), F32(0)]
+        self.st = [(F32(0), F32(0), F32(0))] * 2
+        self.prev = None
+        self.saturated = [False, False]
+
+    def command(self, wl, wr, *, now_s):
+        self.sp = [F32(wl), F32(wr)]
+
+    def _pid(self, e, st):
+        i0, d0, pe = st
+        if self.kd > 0:
+            tf = self.kd / (max(self.kp, F32(1e-12)) * F32(10.0))
+            d = (tf * d0 + self.kd * (e - pe)) / (tf + self.dt)
+        else:
+            d = F32(0.0) * e
+        i_next = i0 + self.ki * e * self.dt
+        pd = self.kp * e + d
+        hi, lo = F32(1.0) - pd, F32(-1.0) - pd
+        if e > 0 and i_next > hi:
+            integ = min(i_next, max(i0, hi))
+        elif e < 0 and i_next < lo:
+            integ = max(i_next, min(i0, lo))
+        else:
+            integ = i_next
+        u = self.kp * e + integ + d
+        u = F32(-1.0) if u < -1 else F32(1.0) if u > 1 else u
+        return u, (integ, d, e)
+
+    def tick(self, cl, cr, *, now_s):
+        if self.prev is None:
+            self.prev = [cl, cr]
+        else:
+            self.meas = [F32(cl - self.prev[0]) * self.k, F32(cr - self.prev[1]) * self.k]
+            self.prev = [cl, cr]
+        out = []
+        for i in range(2):
+            u, self.st[i] = self._pid(self.sp[i] - self.meas[i], self.st[i])
+            out.append(float(u))
+        self.saturated = [abs(u) >= 1.0 for u in out]
+        return tuple(out)
+
+
+def test_duties_are_bit_for_bit_the_python_arithmetic_done_in_f32():
+    for kd in (0.0, 0.002):
+        cfg = FirmwareConfig(kd=kd)
+        c = CFirmware(cfg)
+        c.command(0.0, 0.0, now_s=0.0)  # armed from the start, as _F32Firmware is
+        o = _F32Firmware(cfg)
+        out, _ = _drive([c, o], 3000, seed=4, kd=kd)
+        assert np.array_equal(out[:, 0], out[:, 1]), np.argmax(np.any(out[:, 0] != out[:, 1], axis=1))
+
+
+# -- the watchdog and the ARM latch, tick by tick against the Python firmware ----------------
+
+
+def _script():
+    """(time, action) pairs: arm and drive, go silent, setpoints without ARM, re-arm, stop.
+    Commands land between ticks (t + 1 ms), so no gap is exactly the watchdog's."""
+    ev = [(0.0101, ("cmd", 3.0, -2.0, True, True))]
+    ev += [(0.0101 + 0.05 * i, ("cmd", 3.0, -2.0, False, True)) for i in range(1, 20)]
+    # silent from 0.96 s: trips 200 ms later
+    ev += [(1.5 + 0.05 * i, ("cmd", 2.0, 2.0, False, True)) for i in range(10)]  # no ARM: stays off
+    ev += [(2.0011, ("cmd", 2.0, 2.0, True, True))]  # ARM: back on, WATCHDOG cleared
+    ev += [(2.0011 + 0.05 * i, ("cmd", 2.0, 2.0, False, True)) for i in range(1, 10)]
+    ev += [(2.5011, ("cmd", 2.0, 2.0, True, False))]  # no ENABLE: stop and disarm
+    ev += [(2.6011, ("cmd", 2.0, 2.0, False, True))]  # ENABLE without ARM: stays disarmed
+    return ev
+
+
+def _run_script(fw) -> list[tuple]:
+    ev = _script()
+    rows = []
+    j = 0
+    for k in range(700):
+        t = k * 0.005
+        while j < len(ev) and ev[j][0] <= t:
+            tt, (_, wl, wr, arm, enable) = ev[j]
+            fw.command(wl, wr, now_s=tt, arm=arm, enable=enable)
+            j += 1
+        dl, dr = fw.tick(10 * k, -7 * k, now_s=t)
+        rows.append((round(t, 6), fw.armed, fw.watchdog_tripped, dl, dr, fw.status & 0b11))
+    return rows
+
+
+def test_watchdog_and_latch_behave_as_the_python_firmwares():
+    py, c = _run_script(Firmware(FirmwareConfig())), _run_script(CFirmware(FirmwareConfig()))
+    for a, b in zip(py, c, strict=True):
+        assert a[:3] == b[:3] and a[5] == b[5], (a, b)
+        assert a[3] == pytest.approx(b[3], abs=1e-5) and a[4] == pytest.approx(b[4], abs=1e-5), (a, b)
+    armed = [r[1] for r in c]
+    trip = next(r for r in c if r[2])
+    assert trip[0] == pytest.approx(0.9601 + 0.2, abs=0.005)  # the first tick past 200 ms of silence
+    assert not any(r[1] for r in c if 1.17 < r[0] < 2.0)  # setpoints without ARM never re-arm
+    assert any(armed) and not armed[-1]
+    assert all(r[3] == 0.0 and r[4] == 0.0 for r in c if not r[1])
+
+
+def test_the_watchdog_counts_whole_microseconds_and_trips_only_past_its_period():
+    fw = CFirmware(FirmwareConfig(watchdog_s=0.2))
+    fw.command(1.0, 1.0, now_s=1.0)
+    fw.tick(0, 0, now_s=1.2)  # exactly 200 000 us: not yet
+    assert fw.armed
+    fw.tick(0, 0, now_s=1.200001)
+    assert not fw.armed and fw.watchdog_tripped and fw.duty == [0.0, 0.0]
+    assert fw.status == P.STATUS_WATCHDOG  # no SAT bits left over while disarmed
