@@ -7,8 +7,12 @@ so, where there is none. Real bytes, real ptys, real MuJoCo; nothing is mocked.
 from __future__ import annotations
 
 import ctypes
+import json
 import math
+import signal
 import struct
+import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -375,3 +379,113 @@ def test_the_watchdog_counts_whole_microseconds_and_trips_only_past_its_period()
     fw.tick(0, 0, now_s=1.200001)
     assert not fw.armed and fw.watchdog_tripped and fw.duty == [0.0, 0.0]
     assert fw.status == P.STATUS_WATCHDOG  # no SAT bits left over while disarmed
+
+
+# -- software in the loop: the C core behind a real pty, against the real host -----------------
+
+
+def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
+    from test_hil import _await, _telemetry_after, emulator
+
+    from hil.link import Link
+
+    with emulator("line", "--speed", "2", "--firmware", "c") as emu, Link.open(emu.port) as link:
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        info = _await(link, P.Info).message
+        assert (info.layout_hash, info.fw_major, info.fw_minor) == (P.LAYOUT_HASH, 0, 5)
+        assert info.encoder_cpr == 6400 and info.firmware_rate_hz == 200 and info.telemetry_rate_hz == 100
+        seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
+        ack = _await(link, P.GainsAck).message
+        assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == F32(0.2)
+        t = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+        link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
+        m = _telemetry_after(link, t + 0.05)
+        assert m.status & P.STATUS_ARMED and m.duty_left > 0.2  # kp 0.2 on a 5 rad/s step
+        # silence: the watchdog brakes and latches; setpoints without ARM leave it so
+        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.3)
+        assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0
+        for _ in range(10):
+            link.send(P.Command(4.0, 4.0, P.ENABLE))
+            m = _await(link, P.Telemetry).message
+        assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG
+        last = link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
+        link.tx_seq.next_out = 0  # replay an old sequence number
+        link.send(P.Command(9.0, 9.0, P.ENABLE))
+        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.05)
+        assert m.status & P.STATUS_ARMED and not m.status & P.STATUS_WATCHDOG
+        assert m.stale_commands == 1 and m.last_command_seq == last
+
+
+def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str) -> tuple[dict, np.ndarray]:
+    from test_hil import _last_json
+
+    from twin.cli import main
+
+    out = tmp_path / f"{scenario}-{firmware}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rc = main(["hil", scenario, "--duration", duration, "--speed", speed, "--firmware", firmware,
+               "--out", str(out), "--json"])
+    assert rc == 0, capsys.readouterr().err
+    m = json.loads(_last_json(capsys))
+    log = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    return m, log
+
+
+def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -> float:
+    runs = {}
+    for fw in ("python", "c"):
+        # a run in which the machine stalled the host past the watchdog (two cores shared
+        # by several test runs do) compares a braked robot, not a firmware: run it again
+        for attempt in range(3):
+            m, log = _hil_run(tmp_path / f"{attempt}", capsys, scenario, fw, duration, speed)
+            if not np.any(log["status"].astype(int) & P.STATUS_WATCHDOG):
+                break
+            print(f"\n{fw} run {attempt}: the host stalled past the watchdog (late warnings "
+                  f"{m['link']['late_warnings']}); again")
+        else:
+            pytest.fail(f"{fw}: the watchdog tripped mid-run in 3 runs out of 3")
+        link = m["link"]
+        assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["resyncs"] == 0, (fw, link)
+        assert link["emulator"]["rx_crc_failures"] == 0 and link["emulator"]["stale_commands"] == 0, (fw, link)
+        runs[fw] = log
+    a, b = runs["python"], runs["c"]
+    d = math.hypot(a["x"][-1] - b["x"][-1], a["y"][-1] - b["y"][-1])
+    print(f"\n{scenario} {duration} s: C firmware ends {d * 1e3:.3f} mm from the Python firmware")
+    return d
+
+
+def test_sil_tracks_like_the_python_firmware(tmp_path, capsys):
+    """The host against `twin emulate --firmware c` and against the Python firmware: the
+    same law, plant and timing, so the same path to well under a millimetre. Speed 2, so a
+    loaded machine's stall of the host (100 ms of wall time) is needed to trip a watchdog."""
+    assert _same_tracking(tmp_path, capsys, "hypotrochoid", "20", "2") < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, duration", [("lissajous", "100"), ("hypotrochoid", "150")])
+def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration):
+    assert _same_tracking(tmp_path, capsys, scenario, duration, "5") < 1e-3
+
+
+def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
+    from test_reliability import TWIN, _finish, _start_emulator, _wait_for_control
+
+    session = tmp_path / "s.twinsession"
+    emu, port = _start_emulator("circle", "--speed", "1", "--firmware", "c")
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_for_control(session)
+        host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
+        time.sleep(0.6)
+        host.kill()
+        host.wait(timeout=10)
+    finally:
+        if host.poll() is None:
+            host.kill()
+        _, err = _finish(emu)
+    lines = [ln for ln in err.splitlines() if "watchdog" in ln]
+    assert lines, err
+    t_stop = float(lines[0].split("t=")[1].split()[0])
+    t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
+    assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
