@@ -13,6 +13,7 @@ import signal
 import struct
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -489,3 +490,23 @@ def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
     t_stop = float(lines[0].split("t=")[1].split()[0])
     t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
     assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
+
+
+def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
+    """firmware/fuzz/fuzz_rx.c, the libFuzzer target, under gcc's sanitizers and its own
+    mutating driver (`make -C firmware fuzz` runs libFuzzer itself where clang is)."""
+    import shutil
+
+    from firmware.build import find_compiler
+
+    root = Path(__file__).resolve().parents[1] / "firmware"
+    exe = tmp_path / "fuzz_rx"
+    r = subprocess.run([find_compiler(), "-std=c99", "-O1", "-g", "-fsanitize=address,undefined",
+                        "-fno-sanitize-recover=all", "-o", str(exe), str(root / "fuzz" / "fuzz_rx.c"),
+                        str(root / "core" / "fw.c")], capture_output=True, text=True, timeout=120)
+    if r.returncode != 0 and "sanitize" in r.stderr:
+        pytest.skip(f"this compiler has no ASan/UBSan runtime: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr
+    assert shutil.which(str(exe))
+    run = subprocess.run([str(exe), "20000", "3"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "no promise broken" in run.stdout, run.stdout + run.stderr
