@@ -1,0 +1,430 @@
+"""docs/protocol.md's rules, one check each, held against both robots: the C core and the Python emulator.
+
+Each rule below quotes the document and drives a robot only through bytes in, firmware
+ticks and bytes out, so the same check runs on:
+- `c`: the C reference firmware (`hil.cfirmware.CFirmware`), skipped without a compiler;
+- `python`: `hil.emulator.Emulator` with its MuJoCo plant, over its real pty, stepped one
+  firmware tick at a time (the body of its run loop, so no wall clock is involved).
+Where the Python emulator departs from the document, its case is a strict xfail naming
+the departure: fixing the emulator turns it into a failure that asks for the mark to go.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import re
+import select
+import tty
+
+import pytest
+from cobs import cobs
+
+from hil import protocol as P
+
+RATE_HZ = 200
+EVERY = 2  # ticks per TELEMETRY: 100 Hz
+DT = 1.0 / RATE_HZ
+
+
+class CRobot:
+    def __init__(self) -> None:
+        from hil.cfirmware import CFirmware, CFirmwareUnavailable
+        from twin.firmware import FirmwareConfig
+
+        try:
+            self.fw = CFirmware(FirmwareConfig(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
+        except CFirmwareUnavailable as e:
+            pytest.skip(f"{e} (.ci/run installs it)")
+        self.k = 0
+        self._pending = bytearray()
+        self._out = bytearray()
+
+    def send(self, data: bytes) -> None:
+        self._pending += data
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            t = self.k * DT
+            if self._pending:
+                self.fw.receive(bytes(self._pending), now_s=t)
+                self._pending.clear()
+            self.fw.tick(10 * self.k, -10 * self.k, now_s=t)
+            self._out += self.fw.transmit()
+            self.k += 1
+
+    def received(self) -> bytes:
+        out, self._out = bytes(self._out), bytearray()
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+class PyRobot:
+    def __init__(self) -> None:
+        from hil.emulator import Emulator, EmulatorOptions
+        from twin.scenario import load_scenario
+
+        self.emu = Emulator(load_scenario("line"), EmulatorOptions(firmware_rate_hz=RATE_HZ,
+                                                                   telemetry_rate_hz=RATE_HZ / EVERY))
+        self.fd = os.open(self.emu.port.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.fd)
+        self.k = 0
+        self._pending = bytearray()
+        self._out = bytearray()
+
+    def send(self, data: bytes) -> None:
+        self._pending += data
+
+    def _drain(self, wait_s: float) -> None:
+        while select.select([self.fd], [], [], wait_s)[0]:
+            self._out += os.read(self.fd, 65536)
+
+    def step(self, n: int = 1) -> None:
+        emu = self.emu
+        for _ in range(n):
+            t = self.k * DT
+            if self._pending:
+                os.write(self.fd, bytes(self._pending))
+                self._pending.clear()
+                select.select([emu.port.fd], [], [], 1.0)  # the bytes have crossed the pty
+            emu.t = t
+            # Emulator.run's tick body: the port, the plant, TELEMETRY on telemetry ticks
+            emu._service_port(t)
+            emu.plant.tick(t)
+            if emu.streaming and self.k % emu.ticks_per_telemetry == 0:
+                emu._send_telemetry(t)
+            self._drain(0.0)
+            self.k += 1
+
+    def received(self) -> bytes:
+        self._drain(0.05)
+        out, self._out = bytes(self._out), bytearray()
+        return out
+
+    def close(self) -> None:
+        os.close(self.fd)
+        self.emu.port.close()
+
+
+def frames(robot) -> list[P.Frame]:
+    dec = P.Decoder()
+    out = dec.feed(robot.received())
+    assert dec.stats.resyncs == 0, dec.stats  # whatever a robot sends is well-formed
+    return out
+
+
+def telemetry(robot) -> list[P.Telemetry]:
+    return [f.message for f in frames(robot) if isinstance(f.message, P.Telemetry)]
+
+
+def hello(robot) -> P.Info:
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+    robot.step()
+    (info,) = [f.message for f in frames(robot) if isinstance(f.message, P.Info)]
+    return info
+
+
+def wire(body: bytes, *, fix_crc: bool = True) -> bytes:
+    if fix_crc:
+        body = body[:-2] + P.CRC.pack(P.crc16(body[:-2]))
+    return b"\x00" + cobs.encode(body) + b"\x00"
+
+
+# -- the rules ------------------------------------------------------------------------------
+
+
+def r_frames_before_hello_none(robot):
+    """“TELEMETRY goes out ... from the first HELLO on.” (rule 5): nothing before it."""
+    robot.step(10)
+    assert frames(robot) == []
+
+
+def r_hello_info(robot):
+    """“The robot answers with INFO and starts streaming TELEMETRY.” with the INFO fields."""
+    info = hello(robot)
+    assert info.layout_hash == P.LAYOUT_HASH and info.firmware_rate_hz == RATE_HZ
+    assert info.telemetry_rate_hz == RATE_HZ // EVERY and info.watchdog_ms == 200 and info.encoder_cpr > 0
+    assert info.kp == pytest.approx(0.0127) and info.ki == pytest.approx(0.1573) and info.kd == 0.0
+
+
+def r_streaming_every_n_ticks_with_the_ticks_time(robot):
+    """“TELEMETRY goes out every firmware_rate_hz / telemetry_rate_hz PID ticks, right
+    after the tick ... Each frame carries that tick's encoder sample and time.”"""
+    hello(robot)
+    robot.step(20)
+    tel = telemetry(robot)
+    times = [t.robot_time_us for t in tel]
+    assert len(tel) == 10 and all(b - a == EVERY * 1e6 / RATE_HZ for a, b in itertools.pairwise(times))
+
+
+def r_own_sequence_numbers(robot):
+    """“each side numbers its own frames 0, 1, 2, ...”: INFO, TELEMETRY, PONG in one count."""
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+    robot.step(5)
+    robot.send(P.encode(P.Ping(token=9), 1))
+    robot.step(5)
+    seqs = [f.seq for f in frames(robot)]
+    assert seqs == list(range(len(seqs))) and len(seqs) >= 6
+
+
+def r_ping_pong(robot):
+    """“PONG holds two: u64 token (echoed), then u64 robot_time_us”"""
+    hello(robot)
+    robot.step(3)
+    frames(robot)
+    robot.send(P.encode(P.Ping(token=2**64 - 3), 5))
+    robot.step()
+    (pong,) = [f.message for f in frames(robot) if isinstance(f.message, P.Pong)]
+    assert pong.token == 2**64 - 3 and pong.robot_time_us == round(4 * DT * 1e6)
+
+
+def _drops(robot) -> int:
+    robot.step(EVERY)
+    return telemetry(robot)[-1].crc_failures
+
+
+def _dropped_counted(robot, data: bytes) -> None:
+    hello(robot)
+    before = _drops(robot)
+    robot.send(data)
+    robot.step(EVERY)
+    tel = telemetry(robot)
+    assert tel[-1].crc_failures == before + 1, (before, tel[-1])
+    assert all(isinstance(f, P.Telemetry) for f in tel)  # "no reply and no error frame"
+
+
+def r_drop_crc(robot):
+    """“A receiver drops a run, and counts it, when it is ... failing its CRC”"""
+    body = bytearray(P.frame_body(P.Ping(token=1), 3))
+    body[5] ^= 0x10
+    _dropped_counted(robot, wire(bytes(body), fix_crc=False))
+
+
+def r_drop_cobs(robot):
+    """“... not valid COBS” (a code byte pointing past the run's end)"""
+    _dropped_counted(robot, b"\x00\x09\x01\x02\x00")
+
+
+def r_drop_short(robot):
+    """“... shorter than 6 bytes”"""
+    _dropped_counted(robot, b"\x00" + cobs.encode(b"\x01\x12\x03") + b"\x00")
+
+
+def r_drop_length(robot):
+    """“... of the wrong payload length for its type”"""
+    _dropped_counted(robot, wire(P.HEADER.pack(1, P.Ping.TYPE, 3) + b"\x01\x02" + b"\0\0"))
+
+
+def r_drop_oversize(robot):
+    """“A receiver drops any run of more than 64 bytes between delimiters”, and the next
+    frame still decodes."""
+    _dropped_counted(robot, b"\x00" + bytes(range(1, 66)) + b"\x00")
+    robot.send(P.encode(P.Ping(token=7), 9))
+    robot.step()
+    assert [f.message.token for f in frames(robot) if isinstance(f.message, P.Pong)] == [7]
+
+
+def r_drop_version(robot):
+    """“... of another protocol version”"""
+    _dropped_counted(robot, wire(P.HEADER.pack(2, P.Ping.TYPE, 3) + bytes(8) + b"\0\0"))
+
+
+def r_drop_unknown_type(robot):
+    """“... of an unknown type”"""
+    _dropped_counted(robot, wire(P.HEADER.pack(1, 0x7F, 3) + bytes(8) + b"\0\0"))
+
+
+def r_empty_frame_ignored(robot):
+    """“Two 0x00 bytes in a row delimit an empty frame, which is ignored.” (not counted)"""
+    hello(robot)
+    before = _drops(robot)
+    robot.send(b"\x00" * 20)
+    robot.step(EVERY)
+    assert telemetry(robot)[-1].crc_failures == before
+
+
+def _cmd(robot, w_l: float, w_r: float, flags: int, seq: int) -> None:
+    robot.send(P.encode(P.Command(w_l, w_r, flags), seq))
+
+
+def r_sequence_window(robot):
+    """Rule 1: “A COMMAND is applied only if its seq is newer than the last applied one
+    ... A COMMAND that is older or repeated is ignored and counted in stale_commands.”"""
+    hello(robot)
+    for seq in (65534, 65535, 0, 1):  # newer across the wrap
+        _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, seq)
+        robot.step()
+    for seq in (1, 0, 40000):  # repeated, older, and 'newer' by more than half the window
+        _cmd(robot, 2.0, 2.0, P.ENABLE, seq)
+        robot.step()
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert t.last_command_seq == 1 and t.stale_commands == 3
+
+
+def r_hello_resets_the_window(robot):
+    """Rule 1: “HELLO resets last, so the first COMMAND of a session is always newer.”"""
+    hello(robot)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 500)
+    robot.step()
+    hello(robot)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 3)
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert t.last_command_seq == 3 and t.stale_commands == 0
+
+
+def _trip_tick(robot, last_cmd_k: int, ticks: int) -> int | None:
+    tel = []
+    for _ in range(ticks):
+        robot.step()
+        tel += telemetry(robot)
+    k = next((round(t.robot_time_us * 1e-6 / DT) for t in tel if t.status & P.STATUS_WATCHDOG), None)
+    if k is not None:
+        t = next(t for t in tel if t.status & P.STATUS_WATCHDOG)
+        assert not t.status & P.STATUS_ARMED and t.duty_left == 0.0 and t.duty_right == 0.0
+    return k
+
+
+def r_watchdog(robot):
+    """Rule 2: “With no such COMMAND for watchdog_ms ... sets both duties to 0 ... clears
+    ARMED and sets WATCHDOG.” Within one telemetry period of the deadline."""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 1)
+    robot.step()
+    last_k = robot.k - 1
+    k = _trip_tick(robot, last_k, 60)
+    assert k is not None and 0.2 <= (k - last_k) * DT <= 0.2 + EVERY * DT + 1e-9, k
+
+
+def r_stale_does_not_feed_the_watchdog(robot):
+    """Rule 2: “Only valid, newer COMMANDs feed the watchdog; a dropped or stale frame does not.”"""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 10)
+    robot.step()
+    last_k = robot.k - 1
+    for _ in range(30):
+        _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 10)  # repeated: stale
+        robot.send(b"\x00\x09\x01\x00")  # garbage
+        robot.step(2)
+    k = _trip_tick(robot, last_k, 10)
+    assert k is not None and (k - last_k) * DT <= 0.2 + EVERY * DT + 1e-9
+
+
+def r_latch(robot):
+    """Rule 3: “A disarmed robot stays disarmed, whatever setpoints arrive, until a
+    COMMAND carries ARM. That COMMAND arms it and clears WATCHDOG. A COMMAND without
+    ENABLE stops the wheels and disarms.”"""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 1)
+    robot.step(60)  # the watchdog trips
+    seq = 2
+    for _ in range(10):
+        _cmd(robot, 3.0, 3.0, P.ENABLE, seq)
+        seq += 1
+        robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert not t.status & P.STATUS_ARMED and t.status & P.STATUS_WATCHDOG and t.duty_left == 0.0
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, seq)
+    robot.step(EVERY * 2)
+    t = telemetry(robot)[-1]
+    assert t.status & P.STATUS_ARMED and not t.status & P.STATUS_WATCHDOG and t.duty_left > 0.0
+    _cmd(robot, 3.0, 3.0, 0, seq + 1)
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert not t.status & P.STATUS_ARMED and not t.status & P.STATUS_WATCHDOG and t.duty_left == 0.0
+
+
+def r_range(robot):
+    """Rule 4: “A setpoint that is not finite is applied as 0. One beyond the wheel's
+    limit (9.9 rad/s here) is clamped. Either sets COMMAND_REJECTED in the next TELEMETRY.”"""
+    hello(robot)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 1)
+    robot.step(EVERY)
+    assert not telemetry(robot)[-1].status & P.STATUS_COMMAND_REJECTED
+    for seq, (wl, wr) in enumerate([(math.nan, 1.0), (math.inf, 1.0), (50.0, -50.0)], start=2):
+        _cmd(robot, wl, wr, P.ENABLE, seq)
+        robot.step(EVERY)
+        assert telemetry(robot)[-1].status & P.STATUS_COMMAND_REJECTED, (wl, wr)
+        robot.step(EVERY)
+        assert not telemetry(robot)[-1].status & P.STATUS_COMMAND_REJECTED  # one report, then clear
+    for seq in range(5, 25):  # 1 s at +9.9/-9.9, fed: the wheels are driven, not stopped
+        _cmd(robot, 50.0, -50.0, P.ENABLE, seq)
+        robot.step(10)
+    t = telemetry(robot)[-1]
+    assert t.status & P.STATUS_ARMED
+    assert t.duty_left > 0.0 > t.duty_right
+
+
+def r_set_gains(robot):
+    """SET_GAINS: “The robot always answers with GAINS_ACK. Gains that are not finite, or
+    are negative, are rejected.” The ACK carries “the gains now in force”."""
+    hello(robot)
+    robot.send(P.encode(P.SetGains(0.02, 0.2, 0.0), 7))
+    robot.step()
+    (ack,) = [f.message for f in frames(robot) if isinstance(f.message, P.GainsAck)]
+    assert ack.acked_seq == 7 and ack.result == P.GAINS_OK and ack.kp == pytest.approx(0.02)
+    for seq, g in enumerate([(math.nan, 0.1, 0.0), (0.1, -1.0, 0.0), (0.1, 0.1, math.inf)], start=8):
+        robot.send(P.encode(P.SetGains(*g), seq))
+        robot.step()
+        (ack,) = [f.message for f in frames(robot) if isinstance(f.message, P.GainsAck)]
+        assert ack.acked_seq == seq and ack.result == P.GAINS_REJECTED and ack.kp == pytest.approx(0.02)
+    assert hello(robot).kp == pytest.approx(0.02)
+
+
+def r_robot_to_host_types_are_ignored(robot):
+    """Frames of robot-to-host types are valid (“Robot to host: INFO 0x02, TELEMETRY 0x20,
+    GAINS_ACK 0x21, PONG 0x22.”) but have nothing to do: no answer, no count."""
+    hello(robot)
+    before = _drops(robot)
+    robot.send(P.encode(P.Pong(token=1, robot_time_us=2), 3) + P.encode(P.Telemetry(), 4))
+    robot.step(EVERY)
+    tel = frames(robot)
+    assert all(isinstance(f.message, P.Telemetry) for f in tel) and tel[-1].message.crc_failures == before
+
+
+RULES = [r_frames_before_hello_none, r_hello_info, r_streaming_every_n_ticks_with_the_ticks_time,
+         r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
+         r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
+         r_hello_resets_the_window, r_watchdog, r_stale_does_not_feed_the_watchdog, r_latch, r_range, r_set_gains,
+         r_robot_to_host_types_are_ignored]
+
+#: where hil/emulator.py departs from the document, as found by these checks
+PY_DEPARTS = {
+    r_drop_version: "the emulator's crc_failures leaves out frames of another version",
+    r_drop_unknown_type: "the emulator's crc_failures leaves out frames of an unknown type",
+}
+
+
+def _cases():
+    for rule in RULES:
+        name = rule.__name__.removeprefix("r_")
+        yield pytest.param("c", rule, id=f"c-{name}")
+        marks = [pytest.mark.xfail(strict=True, reason=PY_DEPARTS[rule])] if rule in PY_DEPARTS else []
+        yield pytest.param("python", rule, id=f"python-{name}", marks=marks)
+
+
+@pytest.mark.parametrize("impl, rule", list(_cases()))
+def test_conformance(impl, rule):
+    robot = CRobot() if impl == "c" else PyRobot()
+    try:
+        rule(robot)
+    finally:
+        robot.close()
+
+
+def test_every_rule_quotes_the_document():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    doc = " ".join(text.replace("`", "").replace("**", "").split())
+    for rule in RULES:
+        quotes = re.findall(r"“(.*?)”", rule.__doc__, re.S)
+        assert quotes, rule.__name__
+        for q in quotes:
+            plain = " ".join(q.replace("...", "\0").split())
+            assert all(part.strip() in doc for part in plain.split("\0")), (rule.__name__, q)
+
