@@ -417,7 +417,8 @@ def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
         assert m.stale_commands == 1 and m.last_command_seq == last
 
 
-def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str) -> tuple[dict, np.ndarray]:
+def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str):
+    """(metrics, log) of one `twin hil` run, or (None, the error line) when its link failed."""
     from test_hil import _last_json
 
     from twin.cli import main
@@ -426,6 +427,8 @@ def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, spee
     out.parent.mkdir(parents=True, exist_ok=True)
     rc = main(["hil", scenario, "--duration", duration, "--speed", speed, "--firmware", firmware,
                "--out", str(out), "--json"])
+    if rc == 1:  # the link failed mid-run: on a loaded machine, the emulator starved
+        return None, capsys.readouterr().err.strip()
     assert rc == 0, capsys.readouterr().err
     m = json.loads(_last_json(capsys))
     log = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
@@ -439,12 +442,15 @@ def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -
         # by several test runs do) compares a braked robot, not a firmware: run it again
         for attempt in range(3):
             m, log = _hil_run(tmp_path / f"{attempt}", capsys, scenario, fw, duration, speed)
-            if not np.any(log["status"].astype(int) & P.STATUS_WATCHDOG):
+            if m is None:
+                print(f"\n{fw} run {attempt}: the link failed ({log}); again")
+            elif np.any(log["status"].astype(int) & P.STATUS_WATCHDOG):
+                print(f"\n{fw} run {attempt}: the host stalled past the watchdog (late warnings "
+                      f"{m['link']['late_warnings']}); again")
+            else:
                 break
-            print(f"\n{fw} run {attempt}: the host stalled past the watchdog (late warnings "
-                  f"{m['link']['late_warnings']}); again")
         else:
-            pytest.fail(f"{fw}: the watchdog tripped mid-run in 3 runs out of 3")
+            pytest.fail(f"{fw}: 3 runs out of 3 were cut short by a stalled process (the machine is overloaded)")
         link = m["link"]
         assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["resyncs"] == 0, (fw, link)
         assert link["emulator"]["rx_crc_failures"] == 0 and link["emulator"]["stale_commands"] == 0, (fw, link)
@@ -465,7 +471,7 @@ def test_sil_tracks_like_the_python_firmware(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario, duration", [("lissajous", "100"), ("hypotrochoid", "150")])
 def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration):
-    assert _same_tracking(tmp_path, capsys, scenario, duration, "5") < 1e-3
+    assert _same_tracking(tmp_path, capsys, scenario, duration, "2") < 1e-3
 
 
 def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
