@@ -470,7 +470,11 @@ def test_sil_tracks_like_the_python_firmware(tmp_path, capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario, duration", [("lissajous", "100"), ("hypotrochoid", "150")])
-def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration):
+def test_sil_runs_the_papers_experiments_like_the_python_firmware(request, tmp_path, capsys, scenario, duration):
+    """Six minutes of wall time for the pair (speed 2, so a loaded machine rarely starves
+    a run): the nightly volume, behind --slow like the fuzzer's 50 MB."""
+    if not request.config.getoption("--slow"):
+        pytest.skip("the paper's full experiments on both firmwares take 6 minutes; run with --slow")
     assert _same_tracking(tmp_path, capsys, scenario, duration, "2") < 1e-3
 
 
