@@ -69,7 +69,8 @@ static uint64_t now_us(void) {
 
 /* -- encoders: x4 quadrature on one pin-change interrupt --------------------------- */
 
-static volatile int32_t counts_l, counts_r;
+/* unsigned, so that wrapping past 2^31 counts is defined; the core reads them as i32 */
+static volatile uint32_t counts_l, counts_r;
 static uint8_t last_pind;
 /* (previous AB << 2 | new AB) -> step; 0 for no change or an impossible double step */
 static const int8_t QUAD[16] = {0, 1, -1, 0, -1, 0, 0, 1, 1, 0, 0, -1, 0, -1, 1, 0};
@@ -80,8 +81,8 @@ ISR(PCINT2_vect) {
     uint8_t nl = (uint8_t)(((p >> 2) & 1u) << 1 | ((p >> 4) & 1u));
     uint8_t orr = (uint8_t)(((last_pind >> 3) & 1u) << 1 | ((last_pind >> 7) & 1u));
     uint8_t nr = (uint8_t)(((p >> 3) & 1u) << 1 | ((p >> 7) & 1u));
-    counts_l += QUAD[(ol << 2) | nl];
-    counts_r += QUAD[(orr << 2) | nr];
+    counts_l += (uint32_t)(int32_t)QUAD[(ol << 2) | nl];
+    counts_r += (uint32_t)(int32_t)QUAD[(orr << 2) | nr];
     last_pind = p;
 }
 
@@ -197,8 +198,8 @@ void board_loop(void) {
         tick_due = 0;
         t = now_us(); /* the sample's time: TELEMETRY carries it */
         cli();
-        cl = counts_l;
-        cr = counts_r;
+        cl = (int32_t)counts_l;
+        cr = (int32_t)counts_r;
         sei();
         fw_tick(&fw, cl, cr, t, &dl, &dr);
         set_duty(0, dl);
