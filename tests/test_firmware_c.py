@@ -520,3 +520,39 @@ def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
     assert shutil.which(str(exe))
     run = subprocess.run([str(exe), "20000", "3"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0 and "no promise broken" in run.stdout, run.stdout + run.stderr
+
+
+def test_sil_injected_faults_are_counted_on_both_sides():
+    """test_hil's fault test against the C firmware: the emulator's faults are applied to
+    the C core's frames on their way out and to the host's on their way in."""
+    from test_hil import _await, _report, emulator
+
+    from hil.link import Link
+
+    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7",
+                  "--firmware", "c") as emu:
+        link = Link.open(emu.port)
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        _await(link, P.Info)
+        t0 = time.monotonic()
+        n_sent = 0
+        while time.monotonic() - t0 < 2.0:  # 8 s of robot time, 800 frames; commands back
+            item = link.recv(timeout_s=0.1)
+            if item is not None and isinstance(item[1].message, P.Telemetry):
+                link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
+                n_sent += 1
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(timeout=10)
+        time.sleep(0.2)
+        st = link.stats()
+        link.close()
+    rep = _report(emu)
+    lost = rep["dropped"] + rep["corrupted"]
+    assert rep["dropped"] > 10 and rep["corrupted"] > 10
+    rejected = st.decoder["crc_failures"] + st.decoder["cobs_errors"] + st.decoder["bad_length"]
+    assert rep["corrupted"] <= rejected <= 2 * rep["corrupted"]
+    assert lost - 2 <= st.seq_gaps <= lost
+    assert st.frames_received - 1 + lost == rep["telemetry_sent"]
+    # the way in: every frame the line garbled is one the C core dropped and counted
+    assert rep["corrupted_in"] > 10 and rep["rx_crc_failures"] == rep["corrupted_in"]
+    assert rep["rx_frames"] + rep["dropped_in"] + rep["corrupted_in"] == rep["frames_in"]
