@@ -287,10 +287,12 @@ class Emulator:
         if self.options.drop or self.options.corrupt:
             data = self._fault_incoming(data)
         st = self.decoder.stats
-        before = st.crc_failures + st.cobs_errors + st.bad_length + st.oversize
+        # every frame refused, for any reason the protocol document lists (docs/protocol.md)
+        before = st.crc_failures + st.cobs_errors + st.bad_length + st.oversize + st.version_mismatch + st.unknown_type
         for frame in self.decoder.feed(data):
             self._handle(frame, t)
-        self.counters.crc_failures += st.crc_failures + st.cobs_errors + st.bad_length + st.oversize - before
+        self.counters.crc_failures += (st.crc_failures + st.cobs_errors + st.bad_length + st.oversize
+                                       + st.version_mismatch + st.unknown_type - before)
 
     def _fault_incoming(self, data: bytes) -> bytes:
         """The line from the host drops or garbles whole frames, as it does outgoing ones."""

@@ -83,16 +83,16 @@ def register(name: str, kind: Kind) -> None:
 
 
 def _load_plugins() -> None:
-    # kinds that live in their own modules register on import; a missing optional one
-    # (the C core without a compiler) simply is not listed
+    """Kinds that live in their own modules register when imported: this package's own,
+    then those of packages above twin, found through the `twin.firmwares` entry-point
+    group (the C core, in hil), never imported by name."""
     import importlib
+    from importlib.metadata import entry_points
 
-    for mod in ("twin.firmwares.ros_arduino_bridge",):
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
+    importlib.import_module("twin.firmwares.ros_arduino_bridge")
+    for ep in entry_points(group="twin.firmwares"):
+        if ep.name not in FIRMWARES:
+            ep.load()()
 
 
 def kind(name: str) -> Kind:

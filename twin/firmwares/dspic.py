@@ -168,13 +168,16 @@ class DsPicFirmware:
             self._state = [PIDState(*(np.where(which, 0.0, v) for v in st)) for st in self._state]
 
     def _disarm(self, which: Any) -> None:
+        # duty 0 is no saturation: the flags say what the duty is now (as the C core's do)
         if self.n is None:
             self.armed = False
             self.duty[0] = self.duty[1] = 0.0
+            self.saturated[0] = self.saturated[1] = False
         else:
             self.armed = self.armed & ~np.asarray(which)
             # in place: callers bind the list once
             self.duty[0], self.duty[1] = (np.where(which, 0.0, d) for d in self.duty)
+            self.saturated[0], self.saturated[1] = (np.where(which, False, f) for f in self.saturated)
         self._reset_pid(which)
 
     def _sample(self, counts_left: Any, counts_right: Any) -> None:

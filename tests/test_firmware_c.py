@@ -1,0 +1,557 @@
+"""The C reference firmware (firmware/core) against the protocol document and the Python firmware.
+
+Built for this host with its C compiler (`hil.cfirmware`); every test here skips, saying
+so, where there is none. Real bytes, real ptys, real MuJoCo; nothing is mocked.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import signal
+import struct
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cobs import cobs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil import protocol as P
+from twin.firmwares import model_config
+from twin.firmwares.dspic import DsPicFirmware
+
+try:
+    from hil.cfirmware import CFirmware, CFirmwareUnavailable, load_library
+
+    LIB = load_library()
+except CFirmwareUnavailable as e:  # no cc: the module says why and runs nothing
+    pytest.skip(f"{e} (.ci/run installs it)", allow_module_level=True)
+
+from test_fuzz import _mutate
+from test_protocol import _parse_doc_examples
+
+F32 = np.float32
+
+
+def c_cobs_decode(run: bytes) -> bytes | None:
+    buf = (ctypes.c_uint8 * max(1, len(run))).from_buffer_copy(run or b"\0")
+    n = LIB.fw_cobs_decode(buf, len(run))
+    return None if n < 0 else bytes(buf[:n])
+
+
+def c_cobs_encode(body: bytes) -> bytes:
+    out = (ctypes.c_uint8 * (len(body) + 2))()
+    n = LIB.fw_cobs_encode(body, len(body), out)
+    return bytes(out[:n])
+
+
+def frames(data: bytes) -> list[P.Frame]:
+    """Everything the C core sent, through the Python decoder, which must take all of it."""
+    dec = P.Decoder()
+    out = dec.feed(data)
+    assert dec.stats.resyncs == 0 and dec.buffered == 0, dec.stats
+    return out
+
+
+# -- framing and the document's example frames ---------------------------------------------
+
+
+def test_crc_cobs_and_layout_hash_are_the_protocols():
+    assert LIB.fw_crc16(b"123456789", 9) == 0x29B1
+    fw = CFirmware(model_config())
+    fw.receive(P.encode(P.Hello(P.LAYOUT_HASH), 0), now_s=0.0)
+    (info,) = frames(fw.transmit())
+    assert info.message.layout_hash == P.LAYOUT_HASH
+    rng = np.random.default_rng(5)
+    for n in [0, 1, 2, 53, 54, 253, 254]:
+        for _ in range(20):
+            body = rng.integers(0, 3, n, dtype=np.uint8).tobytes()  # many zeros
+            assert c_cobs_encode(body) == cobs.encode(body)
+            assert c_cobs_decode(cobs.encode(body)) == body
+
+
+def test_the_documents_example_frames_decode_and_the_answers_are_the_documents_bytes():
+    ex = {name: (kv, body, wire) for name, kv, body, wire in _parse_doc_examples()}
+    for _name, (_kv, body, wire) in ex.items():
+        assert c_cobs_decode(wire[1:-1]) == body and c_cobs_encode(body) == wire[1:-1]
+        fw = CFirmware(model_config())
+        assert fw.receive(wire, now_s=0.0) == 1  # every type is a valid frame to the decoder
+    fw = CFirmware(model_config(), telemetry_rate_hz=100)
+    fw.receive(ex["HELLO"][2], now_s=0.0)
+    (info,) = frames(fw.transmit())
+    assert info.seq == 0 and info.message.encoder_cpr == 6400 and info.message.firmware_rate_hz == 200
+    assert info.message.telemetry_rate_hz == 100 and info.message.watchdog_ms == 200
+    assert info.message.kp == F32(0.0127) and info.message.ki == F32(0.1573)
+    fw.receive(ex["COMMAND"][2], now_s=0.001)
+    assert fw.setpoint_rad_s == [1.5, -0.75] and fw.armed and fw.commands_applied == 1
+    # the robot's answers, byte for byte as the document prints them: GAINS_ACK seq 1
+    # (after INFO's seq 0) to SET_GAINS seq 2, and PONG seq 2 at robot time 5 s
+    fw.receive(ex["SET_GAINS"][2], now_s=0.002)
+    assert fw.transmit() == ex["GAINS_ACK"][2]
+    fw.receive(ex["PING"][2], now_s=5.0)
+    assert fw.transmit() == ex["PONG"][2]
+    assert fw.rx_stats["frames"] == 4 and fw.dropped_frames == 0
+
+
+def test_telemetry_carries_the_tick_and_the_counters():
+    fw = CFirmware(model_config(), telemetry_rate_hz=100)
+    fw.receive(P.encode(P.Hello(P.LAYOUT_HASH), 0), now_s=0.0)
+    fw.transmit()
+    fw.tick(0, 0, now_s=0.0)  # a telemetry tick: the first after init
+    fw.receive(P.encode(P.Command(1.0, float("nan"), P.ENABLE | P.ARM), 5), now_s=0.001)
+    fw.receive(P.encode(P.Command(1.0, 1.0, P.ENABLE), 5), now_s=0.002)  # stale
+    fw.receive(b"\x00\x05\x01\x02\x03\x00", now_s=0.003)  # short
+    fw.tick(7, -3, now_s=0.005)  # not a telemetry tick
+    fw.tick(2**31 - 1 + 10, -20, now_s=0.010)  # counts past the i32 wrap
+    tel = [f.message for f in frames(fw.transmit()) if isinstance(f.message, P.Telemetry)]
+    assert len(tel) == 2
+    t = tel[1]
+    assert t.robot_time_us == 10_000 and t.counts_left == -(2**31) + 9 and t.counts_right == -20
+    assert t.last_command_seq == 5 and t.stale_commands == 1 and t.crc_failures == 1
+    assert t.status & P.STATUS_ARMED and t.status & P.STATUS_COMMAND_REJECTED
+    assert t.w_left == fw.measured_rad_s[0] and t.duty_left == fw.duty[0] and t.duty_right == fw.duty[1]
+    assert fw.setpoint_rad_s == [0.0, 0.0]  # the NaN pair: both wheels stop
+    fw.tick(0, 0, now_s=0.015)
+    fw.tick(0, 0, now_s=0.020)
+    (t2,) = [f.message for f in frames(fw.transmit())]
+    assert not t2.status & P.STATUS_COMMAND_REJECTED  # reported once, then cleared
+
+
+# -- fuzzing: the same corpus as hil/protocol.py's, counts held to the Python decoder's --------
+
+
+def _corpus(total: int, seed: int = 2026) -> bytes:
+    """test_fuzz.test_seeded_stress's stream: valid frames, mutated frames, garbage."""
+    rng = np.random.default_rng(seed)
+    msgs = list(P.MESSAGES.values())
+    chunks, fed = [], 0
+    while fed < total:
+        r = rng.random()
+        cls = msgs[int(rng.integers(0, len(msgs)))]
+        vals = []
+        for code in cls.LAYOUT.format.lstrip("<"):
+            if code == "f":
+                vals.append(float(np.float32(rng.normal(0, 100))))
+            else:
+                size = struct.calcsize(code)
+                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
+                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
+        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
+        if r < 0.5:
+            piece = wire
+        elif r < 0.8:
+            piece = _mutate(wire, rng)
+        else:
+            piece = rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
+        chunks.append(piece)
+        fed += len(piece)
+    return b"".join(chunks)
+
+
+def _feed_both(stream: bytes, rng) -> tuple[CFirmware, P.Decoder, int]:
+    fw = CFirmware(model_config(), telemetry_rate_hz=100)
+    dec = P.Decoder()
+    sent = bytearray()
+    i, t = 0, 0.0
+    while i < len(stream):
+        n = int(rng.integers(1, 4096))
+        fw.receive(stream[i:i + n], now_s=t)
+        dec.feed(stream[i:i + n])
+        fw.tick(int(t * 1000), -int(t * 1000), now_s=t)
+        sent += fw.transmit()
+        i += n
+        t += 0.005
+    return fw, dec, len(frames(bytes(sent)))
+
+
+def test_the_fuzz_corpus_through_the_c_core_counts_as_the_python_decoder_does(request):
+    total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
+    stream = _corpus(total)
+    fw, dec, n_sent = _feed_both(stream, np.random.default_rng(7))
+    assert fw.rx_stats == dec.stats.as_dict()
+    assert fw.rx_stats["frames"] > 1000 and fw.rx_stats["cobs_errors"] > 100 and fw.rx_stats["oversize"] > 0
+    s = dec.stats
+    assert fw.dropped_frames == (s.oversize + s.cobs_errors + s.crc_failures + s.version_mismatch + s.unknown_type
+                                 + s.bad_length)
+    assert n_sent > 100  # it answered (INFO, GAINS_ACK, PONG, TELEMETRY), all of it well-formed
+    print(f"\nC fuzz: {len(stream)} bytes, counts equal to the Python decoder's: {fw.rx_stats}")
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=600), cuts=st.lists(st.integers(1, 80), max_size=20))
+def test_any_bytes_in_any_chunking_count_as_the_python_decoder_does(data, cuts):
+    fw = CFirmware(model_config())
+    dec = P.Decoder()
+    i = 0
+    for c in [*cuts, len(data)]:
+        fw.receive(data[i:i + c], now_s=0.0)
+        dec.feed(data[i:i + c])
+        i += c
+    assert fw.rx_stats == dec.stats.as_dict()
+    frames(fw.transmit())
+
+
+def test_every_single_byte_value_stream_and_a_frame_after():
+    fw = CFirmware(model_config())
+    dec = P.Decoder()
+    for b in range(256):
+        fw.receive(bytes([b]) * 1000, now_s=0.0)
+        dec.feed(bytes([b]) * 1000)
+    fw.transmit()
+    fw.receive(P.encode(P.Ping(token=42), 1), now_s=0.0)
+    dec.feed(P.encode(P.Ping(token=42), 1))
+    (pong,) = frames(fw.transmit())
+    assert pong.message.token == 42 and fw.rx_stats == dec.stats.as_dict()
+
+
+# -- the wheel PID: the Python firmware's duties, to f32 rounding ----------------------------
+
+
+def _drive(fws, n_ticks: int, seed: int, *, kd: float = 0.0):
+    """The same counts, commands and times into each firmware; their duties per tick.
+
+    The counts come from a first-order wheel driven by the Python firmware's own duty,
+    so the loop visits saturation, reversals and the anti-windup clamp; setpoints are
+    f32 values, as they arrive over the wire."""
+    rng = np.random.default_rng(seed)
+    rate = 200.0
+    out = np.zeros((n_ticks, len(fws), 2))
+    sat = np.zeros((n_ticks, len(fws), 2), dtype=bool)
+    pos = np.zeros(2)
+    w = np.zeros(2)
+    sp = (0.0, 0.0)
+    for k in range(n_ticks):
+        t = k / rate
+        if k % 400 == 0:  # 2 s steps: the integral (0.7 s) reaches the clamp on the big ones
+            sp = tuple(float(F32(x)) for x in rng.uniform(-14, 14, 2))
+        if k % 20 == 0:  # the host's commands, at 10 Hz
+            for fw in fws:
+                fw.command(sp[0], sp[1], now_s=t + 0.001)
+        if k == n_ticks // 2:  # a blocked wheel: the clamp's case
+            w[:] = 0.0
+        counts = [math.floor(p * 6400 / (2 * math.pi)) for p in pos]
+        for j, fw in enumerate(fws):
+            out[k, j] = fw.tick(counts[0], counts[1], now_s=t)
+            sat[k, j] = fw.saturated
+        duty = out[k, 0]
+        w += (duty * 10.4 - w) * (1 / rate) / 0.05  # 10.4 rad/s at full duty, 50 ms
+        if n_ticks // 2 <= k < n_ticks // 2 + 300:
+            w[:] = 0.0
+        pos += w / rate
+    return out, sat
+
+
+def test_duties_equal_the_python_firmwares_to_f32_rounding():
+    """Tolerance: the C core rounds each operation to f32 (2^-24 relative), the Python
+    to f64. The integral carries its rounding from tick to tick, at most half an f32 ulp
+    of a value under 2 (2^-23) a tick; the other terms are rounded afresh each tick (a
+    few 2^-23). So after n ticks |duty_C - duty_py| <= (n + 4) 2^-23, a worst case; the
+    typical difference (a random walk) is far smaller, and is printed."""
+    for kd in (0.0, 0.002):
+        cfg = model_config(kd=kd)
+        out, sat = _drive([DsPicFirmware(cfg), CFirmware(cfg)], 4000, seed=3, kd=kd)
+        diff = np.abs(out[:, 0] - out[:, 1])
+        n = np.arange(1, len(out) + 1)[:, None]
+        bound = (n + 4) * 2.0**-23
+        assert np.all(diff <= bound), (kd, np.argmax(np.max(diff - bound, axis=1)))
+        saturating = np.abs(out[:, 0]) >= 1.0
+        assert saturating.sum() > 100 and (~saturating).sum() > 100  # both regimes visited
+        clear = np.abs(np.abs(out[:, 0]) - 1.0) > 1e-4  # away from the limit, the flags agree
+        assert np.array_equal(sat[:, 0][clear], sat[:, 1][clear])
+        print(f"\nkd={kd}: max |duty_C - duty_py| {diff.max():.2e} over {len(out)} ticks "
+              f"(bound {bound[-1, 0]:.1e}), median {np.median(diff):.1e}")
+
+
+class _F32Firmware:
+    """twin/firmware.py + controllers/pid.py's arithmetic in numpy float32: the C core's
+    claimed operations and order. Only what this test drives: armed, no watchdog trip."""
+
+    def __init__(self, cfg) -> None:
+        self.kp, self.ki, self.kd = F32(cfg.kp), F32(cfg.ki), F32(cfg.kd)
+        self.dt = F32(1.0) / F32(cfg.rate_hz)
+        self.k = F32(6.28318530717958647692) / F32(cfg.encoder_cpr) * F32(cfg.rate_hz)
+        self.sp = [F32(0), F32(0)]
+        self.meas = [F32(0), F32(0)]
+        self.st = [(F32(0), F32(0), F32(0))] * 2
+        self.prev = None
+        self.saturated = [False, False]
+
+    def command(self, wl, wr, *, now_s):
+        self.sp = [F32(wl), F32(wr)]
+
+    def _pid(self, e, st):
+        i0, d0, pe = st
+        if self.kd > 0:
+            tf = self.kd / (max(self.kp, F32(1e-12)) * F32(10.0))
+            d = (tf * d0 + self.kd * (e - pe)) / (tf + self.dt)
+        else:
+            d = F32(0.0) * e
+        i_next = i0 + self.ki * e * self.dt
+        pd = self.kp * e + d
+        hi, lo = F32(1.0) - pd, F32(-1.0) - pd
+        if e > 0 and i_next > hi:
+            integ = min(i_next, max(i0, hi))
+        elif e < 0 and i_next < lo:
+            integ = max(i_next, min(i0, lo))
+        else:
+            integ = i_next
+        u = self.kp * e + integ + d
+        u = F32(-1.0) if u < -1 else F32(1.0) if u > 1 else u
+        return u, (integ, d, e)
+
+    def tick(self, cl, cr, *, now_s):
+        if self.prev is None:
+            self.prev = [cl, cr]
+        else:
+            self.meas = [F32(cl - self.prev[0]) * self.k, F32(cr - self.prev[1]) * self.k]
+            self.prev = [cl, cr]
+        out = []
+        for i in range(2):
+            u, self.st[i] = self._pid(self.sp[i] - self.meas[i], self.st[i])
+            out.append(float(u))
+        self.saturated = [abs(u) >= 1.0 for u in out]
+        return tuple(out)
+
+
+def test_duties_are_bit_for_bit_the_python_arithmetic_done_in_f32():
+    for kd in (0.0, 0.002):
+        cfg = model_config(kd=kd)
+        c = CFirmware(cfg)
+        c.command(0.0, 0.0, now_s=0.0)  # armed from the start, as _F32Firmware is
+        o = _F32Firmware(cfg)
+        out, _ = _drive([c, o], 3000, seed=4, kd=kd)
+        assert np.array_equal(out[:, 0], out[:, 1]), np.argmax(np.any(out[:, 0] != out[:, 1], axis=1))
+
+
+# -- the watchdog and the ARM latch, tick by tick against the Python firmware ----------------
+
+
+def _script():
+    """(time, action) pairs: arm and drive, go silent, setpoints without ARM, re-arm, stop.
+    Commands land between ticks (t + 1 ms), so no gap is exactly the watchdog's."""
+    ev = [(0.0101, ("cmd", 3.0, -2.0, True, True))]
+    ev += [(0.0101 + 0.05 * i, ("cmd", 3.0, -2.0, False, True)) for i in range(1, 20)]
+    # silent from 0.96 s: trips 200 ms later
+    ev += [(1.5 + 0.05 * i, ("cmd", 2.0, 2.0, False, True)) for i in range(10)]  # no ARM: stays off
+    ev += [(2.0011, ("cmd", 2.0, 2.0, True, True))]  # ARM: back on, WATCHDOG cleared
+    ev += [(2.0011 + 0.05 * i, ("cmd", 2.0, 2.0, False, True)) for i in range(1, 10)]
+    ev += [(2.5011, ("cmd", 2.0, 2.0, True, False))]  # no ENABLE: stop and disarm
+    ev += [(2.6011, ("cmd", 2.0, 2.0, False, True))]  # ENABLE without ARM: stays disarmed
+    return ev
+
+
+def _run_script(fw) -> list[tuple]:
+    ev = _script()
+    rows = []
+    j = 0
+    for k in range(700):
+        t = k * 0.005
+        while j < len(ev) and ev[j][0] <= t:
+            tt, (_, wl, wr, arm, enable) = ev[j]
+            fw.command(wl, wr, now_s=tt, arm=arm, enable=enable)
+            j += 1
+        dl, dr = fw.tick(10 * k, -7 * k, now_s=t)
+        rows.append((round(t, 6), fw.armed, fw.watchdog_tripped, dl, dr, int(fw.armed) | int(fw.watchdog_tripped) << 1))
+    return rows
+
+
+def test_watchdog_and_latch_behave_as_the_python_firmwares():
+    py, c = _run_script(DsPicFirmware(model_config())), _run_script(CFirmware(model_config()))
+    for a, b in zip(py, c, strict=True):
+        assert a[:3] == b[:3] and a[5] == b[5], (a, b)
+        assert a[3] == pytest.approx(b[3], abs=1e-5) and a[4] == pytest.approx(b[4], abs=1e-5), (a, b)
+    armed = [r[1] for r in c]
+    trip = next(r for r in c if r[2])
+    assert trip[0] == pytest.approx(0.9601 + 0.2, abs=0.005)  # the first tick past 200 ms of silence
+    assert not any(r[1] for r in c if 1.17 < r[0] < 2.0)  # setpoints without ARM never re-arm
+    assert any(armed) and not armed[-1]
+    assert all(r[3] == 0.0 and r[4] == 0.0 for r in c if not r[1])
+
+
+def test_the_watchdog_counts_whole_microseconds_and_trips_only_past_its_period():
+    fw = CFirmware(model_config(watchdog_s=0.2))
+    fw.command(1.0, 1.0, now_s=1.0)
+    fw.tick(0, 0, now_s=1.2)  # exactly 200 000 us: not yet
+    assert fw.armed
+    fw.tick(0, 0, now_s=1.200001)
+    assert not fw.armed and fw.watchdog_tripped and fw.duty == [0.0, 0.0]
+    assert fw.status == P.STATUS_WATCHDOG  # no SAT bits left over while disarmed
+
+
+# -- software in the loop: the C core behind a real pty, against the real host -----------------
+
+
+def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
+    from test_hil import _await, _telemetry_after, emulator
+
+    from hil.link import Link
+
+    with emulator("line", "--speed", "2", "--firmware", "c") as emu, Link.open(emu.port) as link:
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        info = _await(link, P.Info).message
+        assert (info.layout_hash, info.fw_major, info.fw_minor) == (P.LAYOUT_HASH, 0, 5)
+        assert info.encoder_cpr == 6400 and info.firmware_rate_hz == 200 and info.telemetry_rate_hz == 100
+        seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
+        ack = _await(link, P.GainsAck).message
+        assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == F32(0.2)
+        t = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+        link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
+        m = _telemetry_after(link, t + 0.05)
+        assert m.status & P.STATUS_ARMED and m.duty_left > 0.2  # kp 0.2 on a 5 rad/s step
+        # silence: the watchdog brakes and latches; setpoints without ARM leave it so
+        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.3)
+        assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0
+        for _ in range(10):
+            link.send(P.Command(4.0, 4.0, P.ENABLE))
+            m = _await(link, P.Telemetry).message
+        assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG
+        last = link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
+        link.tx_seq.next_out = 0  # replay an old sequence number
+        link.send(P.Command(9.0, 9.0, P.ENABLE))
+        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.05)
+        assert m.status & P.STATUS_ARMED and not m.status & P.STATUS_WATCHDOG
+        assert m.stale_commands == 1 and m.last_command_seq == last
+
+
+def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str):
+    """(metrics, log) of one `twin hil` run, or (None, the error line) when its link failed."""
+    from test_hil import _last_json
+
+    from twin.cli import main
+
+    out = tmp_path / f"{scenario}-{firmware}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rc = main(["hil", scenario, "--duration", duration, "--speed", speed, "--firmware", firmware,
+               "--out", str(out), "--json"])
+    if rc == 1:  # the link failed mid-run: on a loaded machine, the emulator starved
+        return None, capsys.readouterr().err.strip()
+    assert rc == 0, capsys.readouterr().err
+    m = json.loads(_last_json(capsys))
+    log = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    return m, log
+
+
+def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -> float:
+    runs = {}
+    for fw in ("python", "c"):
+        # a run in which the machine stalled the host past the watchdog (two cores shared
+        # by several test runs do) compares a braked robot, not a firmware: run it again
+        for attempt in range(3):
+            m, log = _hil_run(tmp_path / f"{attempt}", capsys, scenario, fw, duration, speed)
+            if m is None:
+                print(f"\n{fw} run {attempt}: the link failed ({log}); again")
+            elif np.any(log["status"].astype(int) & P.STATUS_WATCHDOG):
+                print(f"\n{fw} run {attempt}: the host stalled past the watchdog (late warnings "
+                      f"{m['link']['late_warnings']}); again")
+            else:
+                break
+        else:
+            pytest.fail(f"{fw}: 3 runs out of 3 were cut short by a stalled process (the machine is overloaded)")
+        link = m["link"]
+        assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["resyncs"] == 0, (fw, link)
+        assert link["emulator"]["rx_crc_failures"] == 0 and link["emulator"]["stale_commands"] == 0, (fw, link)
+        runs[fw] = log
+    a, b = runs["python"], runs["c"]
+    d = math.hypot(a["x"][-1] - b["x"][-1], a["y"][-1] - b["y"][-1])
+    print(f"\n{scenario} {duration} s: C firmware ends {d * 1e3:.3f} mm from the Python firmware")
+    return d
+
+
+def test_sil_tracks_like_the_python_firmware(tmp_path, capsys):
+    """The host against `twin emulate --firmware c` and against the Python firmware: the
+    same law, plant and timing, so the same path to well under a millimetre. Speed 2, so a
+    loaded machine's stall of the host (100 ms of wall time) is needed to trip a watchdog."""
+    assert _same_tracking(tmp_path, capsys, "hypotrochoid", "20", "2") < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, duration", [("lissajous", "100"), ("hypotrochoid", "150")])
+def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration):
+    """Six minutes of wall time for the pair (speed 2, so a loaded machine rarely starves
+    a run): CI runs it; `-m 'not slow'` leaves it out of a quick local run."""
+    assert _same_tracking(tmp_path, capsys, scenario, duration, "2") < 1e-3
+
+
+def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
+    from test_reliability import TWIN, _finish, _start_emulator, _wait_for_control
+
+    session = tmp_path / "s.twinsession"
+    emu, port = _start_emulator("circle", "--speed", "1", "--firmware", "c")
+    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_for_control(session)
+        host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
+        time.sleep(0.6)
+        host.kill()
+        host.wait(timeout=10)
+    finally:
+        if host.poll() is None:
+            host.kill()
+        _, err = _finish(emu)
+    lines = [ln for ln in err.splitlines() if "watchdog" in ln]
+    assert lines, err
+    t_stop = float(lines[0].split("t=")[1].split()[0])
+    t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
+    assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
+
+
+def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
+    """firmware/fuzz/fuzz_rx.c, the libFuzzer target, under gcc's sanitizers and its own
+    mutating driver (`make -C firmware fuzz` runs libFuzzer itself where clang is)."""
+    import shutil
+
+    from hil.cbuild import find_compiler
+
+    root = Path(__file__).resolve().parents[1] / "firmware"
+    exe = tmp_path / "fuzz_rx"
+    r = subprocess.run([find_compiler(), "-std=c99", "-O1", "-g", "-fsanitize=address,undefined",
+                        "-fno-sanitize-recover=all", "-o", str(exe), str(root / "fuzz" / "fuzz_rx.c"),
+                        str(root / "core" / "fw.c")], capture_output=True, text=True, timeout=120)
+    if r.returncode != 0 and "sanitize" in r.stderr:
+        pytest.skip(f"this compiler has no ASan/UBSan runtime: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr
+    assert shutil.which(str(exe))
+    run = subprocess.run([str(exe), "20000", "3"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "no promise broken" in run.stdout, run.stdout + run.stderr
+
+
+def test_sil_injected_faults_are_counted_on_both_sides():
+    """test_hil's fault test against the C firmware: the emulator's faults are applied to
+    the C core's frames on their way out and to the host's on their way in."""
+    from test_hil import _await, _report, emulator
+
+    from hil.link import Link
+
+    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7",
+                  "--firmware", "c") as emu:
+        link = Link.open(emu.port)
+        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+        _await(link, P.Info)
+        t0 = time.monotonic()
+        n_sent = 0
+        while time.monotonic() - t0 < 2.0:  # 8 s of robot time, 800 frames; commands back
+            item = link.recv(timeout_s=0.1)
+            if item is not None and isinstance(item[1].message, P.Telemetry):
+                link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
+                n_sent += 1
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(timeout=10)
+        time.sleep(0.2)
+        st = link.stats()
+        link.close()
+    rep = _report(emu)
+    lost = rep["dropped"] + rep["corrupted"]
+    assert rep["dropped"] > 10 and rep["corrupted"] > 10
+    rejected = st.decoder["crc_failures"] + st.decoder["cobs_errors"] + st.decoder["bad_length"]
+    assert rep["corrupted"] <= rejected <= 2 * rep["corrupted"]
+    assert lost - 2 <= st.seq_gaps <= lost
+    assert st.frames_received - 1 + lost == rep["telemetry_sent"]
+    # the way in: every frame the line garbled is one the C core dropped and counted
+    assert rep["corrupted_in"] > 10 and rep["rx_crc_failures"] == rep["corrupted_in"]
+    assert rep["rx_frames"] + rep["dropped_in"] + rep["corrupted_in"] == rep["frames_in"]
