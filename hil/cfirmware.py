@@ -313,14 +313,13 @@ def _make(config: DsPicConfig, *, n: int | None = None) -> CFirmware:
 def register() -> None:
     """The `twin.firmwares` entry point: the C core as firmware kind 'c', configured as the
     paper's firmware (the same protocol, gains and rates)."""
-    from dataclasses import dataclass as _dataclass
-    from typing import ClassVar
-
     from twin.firmwares import FIRMWARES, Kind
     from twin.firmwares import register as add
 
-    @_dataclass(frozen=True)
-    class CConfig(DsPicConfig):
-        kind: ClassVar[str] = "c"
-
     add("c", Kind(CConfig, _make, from_model=FIRMWARES["dspic"].from_model))
+
+
+class CConfig(DsPicConfig):
+    """The paper's firmware's configuration, naming the C core as the kind that runs it."""
+
+    kind = "c"

@@ -16,11 +16,14 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario, scenario_raw
 from twin.errors import ScenarioError, TwinError
 from twin.scenario import from_dict
+
+DEFAULT_BAUD = 921600  # our protocol's (docs/protocol.md, the baud arithmetic)
 
 
 def _number(name: str, ok, rule: str):
@@ -46,18 +49,27 @@ def _positive(name: str):
     return _number(name, lambda v: v > 0, "> 0")
 
 
-def _gains(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
+def _gains(text: str) -> tuple[float, ...]:
+    """kp,ki,kd (our protocol) or kp:kd:ki:ko (ROSArduinoBridge, integers); the firmware
+    kind decides which, in cmd_hil."""
+    parts = text.replace(":", ",").split(",")
     try:
         vals = tuple(float(p) for p in parts)
     except ValueError:
         vals = ()
-    if len(vals) != 3 or not all(math.isfinite(v) and v >= 0 for v in vals):
-        raise argparse.ArgumentTypeError(f"--gains must be kp,ki,kd (three numbers >= 0), got '{text}'")
-    return vals  # type: ignore[return-value]
+    if len(vals) not in (3, 4) or not all(math.isfinite(v) and v >= 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"--gains must be kp,ki,kd (three numbers >= 0), or kp:kd:ki:ko for "
+                                         f"ros_arduino_bridge (four integers), got '{text}'")
+    return vals
 
 
 EMULATOR_FAULTS = ("drop", "corrupt", "latency_ms", "silent_at", "close_at")
+#: what `--firmware` names: our protocol's two firmwares, and ROSArduinoBridge's dialect
+FIRMWARE_CHOICES = ("dspic", "c", "ros_arduino_bridge")
+
+
+def _firmware_kind(args: argparse.Namespace, scenario) -> str:
+    return args.firmware or scenario.firmware.kind
 
 
 def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
@@ -81,8 +93,9 @@ def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
     g.add_argument("--close-at", type=float, metavar="S",
                    help="close the port and exit S seconds after the first arming")
     g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
-    g.add_argument("--firmware", choices=("python", "c"), default="python",
-                   help="the robot's firmware: the Python one, or the C reference firmware (needs cc)")
+    g.add_argument("--firmware", choices=FIRMWARE_CHOICES, default=None,
+                   help="the robot's firmware: dspic (the paper's, in Python), c (the C reference firmware, "
+                        "needs cc), ros_arduino_bridge (its text protocol); default: the scenario's [firmware] kind")
 
 
 def register(sub) -> None:
@@ -96,6 +109,11 @@ def register(sub) -> None:
                    help="stop the motors after MS without a valid COMMAND (default 200)")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     e.add_argument("--json", action="store_true", help="print what was sent and injected as JSON at exit")
+    e.add_argument("--reset-on-open", action="store_true",
+                   help="ros_arduino_bridge: opening the port resets the board (an Arduino's DTR), then --boot-s "
+                        "of bootloader before the first reply")
+    e.add_argument("--boot-s", type=_positive("--boot-s"), default=1.6, metavar="S",
+                   help="ros_arduino_bridge: the bootloader's time after a reset (default 1.6 s, an Uno's)")
     _add_emulator_args(e, for_host=False)
     e.set_defaults(func=cmd_emulate)
 
@@ -104,10 +122,17 @@ def register(sub) -> None:
     h.add_argument("--port", metavar="URL",
                    help="the robot: /dev/ttyUSB0, /dev/pts/N, socket://host:port, rfc2217://..., spy://...; "
                         "default: start `twin emulate` on a new pty")
-    h.add_argument("--baud", type=int, default=921600, help="baud rate for a real serial port (default 921600)")
+    h.add_argument("--baud", type=int, default=DEFAULT_BAUD,
+                   help="baud rate for a real serial port (default 921600; ros_arduino_bridge: its 57600)")
     h.add_argument("--duration", type=_positive("--duration"), metavar="S",
                    help="run time in s (overrides the scenario)")
-    h.add_argument("--gains", type=_gains, metavar="KP,KI,KD", help="send SET_GAINS to the robot at start")
+    h.add_argument("--gains", type=_gains, metavar="KP,KI,KD",
+                   help="send the robot these gains at start: kp,ki,kd (SET_GAINS), or kp:kd:ki:ko for "
+                        "ros_arduino_bridge (u, integers)")
+    h.add_argument("--excite", action="store_true",
+                   help="drive a characterisation routine instead of the law (steps, ramps, spins; twin.excite), "
+                        "recorded for twin calibrate; telemetry at the firmware rate when it starts the emulator")
+    h.add_argument("--in-place", action="store_true", help="with --excite: spins only, the robot stays on the spot")
     h.add_argument("--passive", action="store_true", help="only listen and mirror (a robot driven by something else)")
     h.add_argument("--record", metavar="FILE", help="append every frame to this session file (for twin replay)")
     h.add_argument("--reconnect", type=_positive("--reconnect"), metavar="S",
@@ -127,6 +152,19 @@ def register(sub) -> None:
     b.add_argument("--check", action="store_true", help="exit 1 when a figure misses its target")
     b.set_defaults(func=cmd_bench)
 
+    c = sub.add_parser("calibrate", help="fit the model's motor, gearbox and inertia to recorded sessions "
+                                         "(mujoco.sysid; the sysid extra)")
+    c.add_argument("sessions", nargs="+", metavar="SESSION", help="files written by twin hil --record (--excite)")
+    c.add_argument("--params", metavar="NAME,...",
+                   help="parameters to fit (default: what the data can separate, from R, K, armature, damping, "
+                        "caster and tire friction, chassis mass)")
+    c.add_argument("--model", metavar="MODEL", help="the model to fit (default: the session's scenario's)")
+    c.add_argument("--out", metavar="FILE.xml", help="write the calibrated scene here (and its robot beside it)")
+    c.add_argument("--report", metavar="DIR", help="write measured against predicted wheel angles and speeds, "
+                                                   "before and after (report.png, report.json)")
+    c.add_argument("--json", action="store_true", help="print the result as JSON")
+    c.set_defaults(func=cmd_calibrate)
+
     r = sub.add_parser("replay", help="rebuild a recorded HIL session's log, metrics and Rerun recording")
     r.add_argument("session", help="a file written by twin hil --record")
     add_output_args(r)
@@ -140,6 +178,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     from .emulator import Emulator, EmulatorOptions, RawPort, install_signal_handlers
 
     scenario = run_scenario(args.scenario, args.set, duration=None)
+    if _firmware_kind(args, scenario) == "ros_arduino_bridge":
+        return _emulate_text(args, scenario)
     port = None
     if args.port is not None:
         try:
@@ -151,7 +191,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                            drop=args.drop, corrupt=args.corrupt, latency_ms=args.latency_ms,
                            jitter_ms=args.jitter_ms, silent_at_s=args.silent_at, close_at_s=args.close_at,
                            garbage_at_s=args.garbage_at, seed=args.seed)
-    if args.firmware == "c":
+    if _firmware_kind(args, scenario) == "c":
         from .sil import SilEmulator as Emulator  # the C core in place of the Python firmware
     try:
         emu = Emulator(scenario, opts, port=port)
@@ -174,9 +214,36 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _emulate_text(args: argparse.Namespace, scenario) -> int:
+    """`twin emulate --firmware ros_arduino_bridge`: the twin behind a pty speaking
+    ROSArduinoBridge's text protocol at its baud's pace (hil.ros_arduino_bridge)."""
+    from .ros_arduino_bridge import RabEmulator, RabEmulatorOptions
+
+    for name in ("drop", "corrupt", "latency_ms", "jitter_ms"):
+        if getattr(args, name):
+            raise ScenarioError(f"--{name.replace('_', '-')} acts on our protocol's frames; the ROSArduinoBridge "
+                                "emulator has no fault injection (yet)")
+    opts = RabEmulatorOptions(speed=args.speed, duration_s=args.duration, reset_on_open=args.reset_on_open,
+                              boot_s=args.boot_s, seed=args.seed)
+    try:
+        emu = RabEmulator(scenario, opts, port_path=args.port)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
+    signal.signal(signal.SIGTERM, emu.stop)
+    signal.signal(signal.SIGINT, emu.stop)
+    print(emu.banner(), file=sys.stderr, flush=True)
+    print(f"PORT {emu.port.path}", flush=True)
+    stats = emu.run()
+    if args.json:
+        print(json.dumps({**stats, "robot_time_s": emu.t}), flush=True)
+    return 0
+
+
 def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "twin.cli", "emulate", args.scenario, "--speed", repr(args.speed),
-           "--seed", str(args.seed), "--firmware", args.firmware]
+           "--seed", str(args.seed)]
+    if args.firmware:
+        cmd += ["--firmware", args.firmware]
     for s in args.set:
         cmd += ["--set", s]
     cmd.append("--json")  # its report of what it injected, for the summary
@@ -222,10 +289,31 @@ def cmd_hil(args: argparse.Namespace) -> int:
 
     raw = scenario_raw(args.scenario, args.set, duration=args.duration)
     scenario = from_dict(copy.deepcopy(raw))
+    kind = _firmware_kind(args, scenario)
     if args.record is not None:
         rec = Path(args.record)
         if rec.is_dir():
             raise ScenarioError(f"--record: '{rec}' is a folder")
+    if args.in_place and not args.excite:
+        raise ScenarioError("--in-place goes with --excite")
+    if kind == "ros_arduino_bridge":
+        return _hil_text(args, raw, scenario)
+    if args.gains is not None and len(args.gains) != 3:
+        raise ScenarioError(f"--gains: the {kind} firmware takes kp,ki,kd (three numbers), got {len(args.gains)}")
+    setpoints = None
+    if args.excite:
+        from twin.excite import excitation
+        from twin.model import load_robot
+
+        num = load_robot(scenario.model).numerics
+        ex = excitation(scenario.duration_s if args.duration else 30.0,
+                        wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"], in_place=args.in_place)
+        scenario = replace(scenario, duration_s=ex.duration_s)
+        raw["duration_s"] = ex.duration_s
+        setpoints = ex
+        if args.telemetry_rate is None and args.port is None:
+            # calibration needs every applied duty: one TELEMETRY a firmware tick
+            args.telemetry_rate = args.firmware_rate or num["firmware_rate_hz"]
     o = prepare_outputs(args, scenario.name)
     emu = None
     try:
@@ -235,8 +323,10 @@ def cmd_hil(args: argparse.Namespace) -> int:
         opts = HostOptions(port=port, duration_s=scenario.duration_s, baudrate=args.baud, gains=args.gains,
                            passive=args.passive, record=Path(args.record) if args.record else None,
                            reconnect_s=args.reconnect, telemetry_timeout_s=args.telemetry_timeout_ms / 1e3,
-                           shadow=not args.no_shadow, meta={"scenario": raw})
-        host = Host(scenario, opts, sinks=[o.sink] if o.sink else [])
+                           shadow=not args.no_shadow,
+                           meta={"scenario": raw, "excite": {"duration_s": scenario.duration_s,
+                                                             "in_place": args.in_place} if args.excite else None})
+        host = Host(scenario, opts, sinks=[o.sink] if o.sink else [], setpoints=setpoints)
         t0 = time.perf_counter()
         result = host.run()
         link = result.metrics["link"]
@@ -254,6 +344,50 @@ def cmd_hil(args: argparse.Namespace) -> int:
         f"{_ms(link['latency_ms_median'])}, p99 {_ms(link['latency_ms_p99'])}; round trip {_ms(link['rtt_ms_median'])}",
         f"host wall time {time.perf_counter() - t0:.2f} s",
     ]
+    finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
+    return 0
+
+
+def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
+    """`twin hil --firmware ros_arduino_bridge`: the law driving a ROSArduinoBridge board."""
+    from .rab_host import RabHost, RabHostOptions, as_rab
+
+    for name in ("passive", "excite", "reconnect"):
+        if getattr(args, name):
+            raise ScenarioError(f"--{name} is for our protocol's robots; ROSArduinoBridge has no such mode here")
+    gains = None
+    if args.gains is not None:
+        if len(args.gains) != 4 or not all(float(g).is_integer() for g in args.gains):
+            raise ScenarioError("--gains: ros_arduino_bridge takes kp:kd:ki:ko, four integers (u sends integers), "
+                                f"got {':'.join(f'{g:g}' for g in args.gains)}")
+        gains = tuple(int(g) for g in args.gains)
+    scenario = as_rab(scenario)
+    raw = {**raw, "firmware": {**(raw.get("firmware") or {}), "kind": "ros_arduino_bridge"}}
+    o = prepare_outputs(args, scenario.name)
+    emu = None
+    try:
+        port = args.port
+        if port is None:
+            args.firmware = "ros_arduino_bridge"
+            emu, port = _start_emulator(args)
+        opts = RabHostOptions(port=port, duration_s=scenario.duration_s, gains=gains,
+                              baudrate=None if args.baud == DEFAULT_BAUD else args.baud,
+                              record=Path(args.record) if args.record else None, shadow=not args.no_shadow,
+                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0), meta={"scenario": raw})
+        host = RabHost(scenario, opts, sinks=[o.sink] if o.sink else [])
+        t0 = time.perf_counter()
+        result = host.run()
+        link = result.metrics["link"]
+    except BaseException:
+        o.abort()
+        _stop_emulator(emu)
+        raise
+    _stop_emulator(emu)
+    lines = [f"link: ROSArduinoBridge at {link['baud']} baud, {link['transactions']} transactions, reply median "
+             f"{_ms(link['reply_ms_median'])}, p99 {_ms(link['reply_ms_p99'])}; control rate "
+             f"{link['control_rate_hz'] or 0:.1f} Hz of {link['control_rate_hz_asked']:.1f} asked, "
+             f"{link['late_periods']} periods late",
+             f"host wall time {time.perf_counter() - t0:.2f} s"]
     finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
     return 0
 
@@ -284,6 +418,50 @@ def cmd_replay(args: argparse.Namespace) -> int:
     result.metrics["replay"] = {"session": str(path), "truncated": truncated}
     finish_outputs(args, o, result, core.rows, core.scenario,
                    extra_lines=["the session file ends in a torn record (a crash or an unplug)"] if truncated else ())
+    return 0
+
+
+# -- calibrate ----------------------------------------------------------------------------
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from twin.calibrate import DEFAULT_PARAMS, calibrate, check_param_names, write_calibrated
+
+    from .calibrate import recording_from_session
+
+    names = check_param_names([n.strip() for n in args.params.split(",") if n.strip()]) if args.params \
+        else DEFAULT_PARAMS
+    out = Path(args.out) if args.out else None
+    if out is not None and (out.suffix != ".xml" or out.is_dir()):
+        raise ScenarioError(f"--out: the file name must end in .xml, got '{out}'")
+    report = None
+    if args.report:
+        from twin.outputs import prepare_out_dir
+
+        report = prepare_out_dir(args.report)
+    recs, models = [], set()
+    for p in args.sessions:
+        path = Path(p)
+        if not path.is_file():
+            raise ScenarioError(f"session file {path} does not exist")
+        rec, sc = recording_from_session(path)
+        recs.append(rec)
+        models.add(sc.model)
+    model = args.model or (models.pop() if len(models) == 1 else None)
+    if model is None:
+        raise ScenarioError("the sessions ran different models; say which to fit with --model")
+    cal = calibrate(recs, model=model, params=names, fix_unidentifiable=not args.params)
+    written = write_calibrated(cal, out) if out is not None else []
+    if report is not None:
+        from .calibrate import write_report
+
+        written += write_report(cal, recs, model, report)
+    if args.json:
+        print(json.dumps({**cal.as_dict(), "written": [str(w) for w in written]}, indent=2))
+    else:
+        print(cal.summary())
+        if written:
+            print("  wrote " + ", ".join(str(w) for w in written))
     return 0
 
 

@@ -47,7 +47,7 @@ from twin.plant import Plant
 from twin.record import COLUMNS, RunRecord
 from twin.scenario import Scenario
 from twin.sim import Result
-from twin.step import ControlParams, ControlState, Observation, control_step
+from twin.step import ControlParams, ControlState, Observation, control_step, count_delta
 
 from . import protocol as P
 from .link import Link, LinkError
@@ -91,28 +91,76 @@ def firmware_settings(info: P.Info) -> dict[str, Any]:
             "watchdog_s": max(info.watchdog_ms, 1) / 1e3, "kp": info.kp, "ki": info.ki, "kd": info.kd}
 
 
+@dataclass(frozen=True)
+class RobotLink:
+    """What the host knows of the robot before the run, whatever its dialect: the
+    firmware settings it reports or is configured with, and the control rate."""
+
+    firmware_settings: dict[str, Any]
+    control_rate_hz: float | None = None
+
+    @classmethod
+    def from_info(cls, info: P.Info) -> RobotLink:
+        """Our protocol's INFO: the robot says its rates, resolution and gains."""
+        return cls(firmware_settings(info), float(info.telemetry_rate_hz))
+
+    def as_meta(self) -> dict[str, Any]:
+        return {"firmware_settings": self.firmware_settings, "control_rate_hz": self.control_rate_hz}
+
+
+NAN = math.nan
+
+
+class RobotSample(NamedTuple):
+    """One period's word from the robot: its time (s; the robot's clock, or the host's for
+    a board without one), its encoder counters, and what it reports of itself (NaN where
+    the dialect carries nothing: ROSArduinoBridge reports counts alone)."""
+
+    time_s: float
+    counts_left: int
+    counts_right: int
+    w_left: float = NAN
+    w_right: float = NAN
+    duty_left: float = NAN
+    duty_right: float = NAN
+    status: int = 0
+    armed: bool = True
+
+    @classmethod
+    def from_telemetry(cls, tel: P.Telemetry) -> RobotSample:
+        return cls(tel.robot_time_us * 1e-6, tel.counts_left, tel.counts_right, tel.w_left, tel.w_right,
+                   tel.duty_left, tel.duty_right, tel.status, bool(tel.status & P.STATUS_ARMED))
+
+
 class HostCore:
     """The host's computation, frame by frame: `on_telemetry` runs `twin.step.control_step`
     and fills a `twin.record.RunRecord` (`record`), which metrics and Rerun read."""
 
     FINISHED = object()
 
-    def __init__(self, scenario: Scenario, info: P.Info, *, duration_s: float, wall_t0: float = 0.0,
-                 start_on_armed: bool = True, shadow: bool = True, source: str = "hil") -> None:
+    def __init__(self, scenario: Scenario, link: RobotLink | P.Info, *, duration_s: float, wall_t0: float = 0.0,
+                 start_on_armed: bool = True, shadow: bool = True, source: str = "hil",
+                 setpoints: Any = None) -> None:
+        """`link`: what the robot said of itself (our protocol's INFO) or what the host
+        knows of it; `setpoints`: a function of time (s) giving (w_left, w_right) in
+        rad/s to send instead of the law's (an excitation run, `twin.excite`)."""
+        if isinstance(link, P.Info):
+            link = RobotLink.from_info(link)
         self.scenario = sc = scenario
-        self.info = info
+        self.link = link
+        self.setpoints = setpoints
         self.duration_s = duration_s
         self.wall_t0 = wall_t0
         self.start_on_armed = start_on_armed
         self.robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
         self.model, self.data = self.robot.model, self.robot.data
         self.robot.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
-        # the robot's INFO, not the scenario, says how it runs
-        self.config = cfg = resolve(sc, self.robot, control_rate_hz=float(info.telemetry_rate_hz),
-                                    firmware_overrides=firmware_settings(info))
+        # the robot's word (INFO), not the scenario, says how it runs
+        self.config = cfg = resolve(sc, self.robot, control_rate_hz=link.control_rate_hz,
+                                    firmware_overrides=link.firmware_settings)
         self.control_rate_hz = cfg.control_rate_hz
         self.supply_v = cfg.firmware.supply_voltage_v
-        self.cpr = info.encoder_cpr
+        self.cpr = cfg.firmware.encoder_cpr
         # a HIL host has no ground truth: the law always runs on odometry
         self.params = ControlParams(cfg.tracking, 2.0 * math.pi / self.cpr, truth=False)
         n = math.ceil(duration_s * self.control_rate_hz) + 2
@@ -131,7 +179,8 @@ class HostCore:
             timelines=(("robot_time", "robot_time_s", "duration"), ("wall_time", "wall_time_s", "timestamp")),
             source=source)
         self.log = self.record.log
-        self.t0_us: int | None = None
+        self.t0_s: float | None = None
+        self._last: RobotSample | None = None
         self.state: ControlState | None = None
         q = self.robot
         self._q0 = q.chassis_qpos
@@ -141,11 +190,12 @@ class HostCore:
     def rows(self) -> int:
         return self.record.rows
 
-    def set_gains(self, kp: float, ki: float, kd: float) -> None:
-        """The robot acknowledged new gains: the record and the shadow's firmware take them."""
-        self.record.gains.update(kp=kp, ki=ki, kd=kd)
+    def set_gains(self, **gains: float) -> None:
+        """The robot acknowledged new gains (by name: kp, ki, kd, and ko for an integer
+        firmware): the record and the shadow's firmware take them."""
+        self.record.gains.update(gains)
         if self.shadow is not None:
-            self.shadow.firmware.set_gains(kp, ki, kd)
+            self.shadow.firmware.set_gains(**gains)
 
     def on_frame(self, message: P.Message, *, host_time_s: float) -> tuple[float, float] | object | None:
         """The one per-frame function of the live host and of replay: GAINS_ACK updates the
@@ -153,7 +203,7 @@ class HostCore:
         returned. Other messages are the link's business. `publish` then shows the new
         row to the sinks (the live host does so after its COMMAND is on the wire)."""
         if isinstance(message, P.GainsAck):
-            self.set_gains(message.kp, message.ki, message.kd)
+            self.set_gains(kp=message.kp, ki=message.ki, kd=message.kd)
             return None
         if not isinstance(message, P.Telemetry):
             return None
@@ -163,32 +213,49 @@ class HostCore:
         for s in sinks:
             s.on_step(self.record, self.record.rows - 1)
 
+    @property
+    def started(self) -> bool:
+        return self.t0_s is not None
+
     def on_telemetry(self, tel: P.Telemetry, *, host_time_s: float) -> tuple[float, float] | object | None:
-        """One frame: (w_left, w_right) to send, None before the run starts, or FINISHED."""
+        return self.on_sample(RobotSample.from_telemetry(tel), host_time_s=host_time_s)
+
+    def on_sample(self, smp: RobotSample, *, host_time_s: float) -> tuple[float, float] | object | None:
+        """One period: (w_left, w_right) to send, None before the run starts, or FINISHED."""
         sc, run = self.scenario, self.record
-        if self.t0_us is None:
-            if self.start_on_armed and not tel.status & P.STATUS_ARMED:
+        if self.t0_s is None:
+            if self.start_on_armed and not smp.armed:
                 return None
-            self.t0_us = tel.robot_time_us
+            self.t0_s = smp.time_s
             self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad,
-                                            counts=(tel.counts_left, tel.counts_right))
-        t = (tel.robot_time_us - self.t0_us) * 1e-6
+                                            counts=(smp.counts_left, smp.counts_right))
+            self._last = smp
+        t = smp.time_s - self.t0_s
         if t > self.duration_s + 0.5 / self.control_rate_hz or run.rows >= len(run.table):
             return self.FINISHED
+        k = 2.0 * math.pi / self.cpr
+        wl_m, wr_m = smp.w_left, smp.w_right
+        if math.isnan(wl_m):
+            # the robot reports no speed: the host's own estimate from the counts
+            last, dt = self._last, smp.time_s - self._last.time_s
+            wl_m = count_delta(smp.counts_left, last.counts_left) * k / dt if dt > 0 else 0.0
+            wr_m = count_delta(smp.counts_right, last.counts_right) * k / dt if dt > 0 else 0.0
+        self._last = smp
         supply = self.supply_v
-        obs = Observation(wL_meas=tel.w_left, wR_meas=tel.w_right, wL_true=tel.w_left, wR_true=tel.w_right,
-                          duty_L=tel.duty_left, duty_R=tel.duty_right, volt_L=tel.duty_left * supply,
-                          volt_R=tel.duty_right * supply)
+        obs = Observation(wL_meas=wl_m, wR_meas=wr_m, wL_true=wl_m, wR_true=wr_m,
+                          duty_L=smp.duty_left, duty_R=smp.duty_right, volt_L=smp.duty_left * supply,
+                          volt_R=smp.duty_right * supply)
         ref = sc.trajectory.sample(t, unwrap=False)
-        rec, self.state = control_step(t, ref, tel.counts_left, tel.counts_right, obs, self.state, self.params)
+        rec, self.state = control_step(t, ref, smp.counts_left, smp.counts_right, obs, self.state, self.params)
         # the robot's pose is its odometry: the PC knows no other
         rec = rec._replace(x=rec.x_odom, y=rec.y_odom, theta=rec.theta_odom)
-        k = 2.0 * math.pi / self.cpr
-        self._mirror(rec.x, rec.y, rec.theta, tel.counts_left * k, tel.counts_right * k)
+        if self.setpoints is not None:
+            wl, wr = self.setpoints(t)
+            rec = rec._replace(wL_cmd=wl, wR_cmd=wr)
+        self._mirror(rec.x, rec.y, rec.theta, smp.counts_left * k, smp.counts_right * k)
         sx, sy, sth, swl, swr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd)
-        extra = HilExtra(tel.robot_time_us * 1e-6, self.wall_t0 + host_time_s, float(tel.status),
-                         sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - tel.w_left,
-                         swr - tel.w_right)
+        extra = HilExtra(smp.time_s, self.wall_t0 + host_time_s, float(smp.status),
+                         sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - wl_m, swr - wr_m)
         run.append((*rec, *extra))
         return rec.wL_cmd, rec.wR_cmd
 
@@ -264,10 +331,11 @@ class HostOptions:
 
 
 class Host:
-    def __init__(self, scenario: Scenario, options: HostOptions, *, sinks=()) -> None:
+    def __init__(self, scenario: Scenario, options: HostOptions, *, sinks=(), setpoints: Any = None) -> None:
         self.scenario = scenario
         self.opt = options
         self.sinks = list(sinks)
+        self.setpoints = setpoints
         self.events: list[dict[str, Any]] = []
         self.latency_s: list[float] = []
         self.late_warnings = 0
@@ -346,7 +414,7 @@ class Host:
         ack = got[1].message
         if ack.result != P.GAINS_OK:
             raise HilInputError(f"the robot rejected the gains kp={kp:g}, ki={ki:g}, kd={kd:g}")
-        self.core.set_gains(ack.kp, ack.ki, ack.kd)
+        self.core.set_gains(kp=ack.kp, ki=ack.ki, kd=ack.kd)
         return ack
 
     def _ping(self, n: int) -> None:
@@ -370,7 +438,8 @@ class Host:
             self.link = self._open_link()
             info = self._handshake()
             self.core = core = HostCore(self.scenario, info, duration_s=opt.duration_s, wall_t0=self._wall0,
-                                        start_on_armed=not opt.passive, shadow=opt.shadow)
+                                        start_on_armed=not opt.passive, shadow=opt.shadow,
+                                        setpoints=self.setpoints)
             if opt.gains is not None:
                 self._set_gains(*opt.gains)
             self._ping(5)
@@ -468,11 +537,11 @@ class Host:
         opt = self.opt
         if m.status & P.STATUS_ARMED:
             w.arm_pending = False
-        elif not opt.passive and core.t0_us is not None and not w.arm_pending:
+        elif not opt.passive and core.started and not w.arm_pending:
             w.arm_pending = True
             self._event("watchdog", "the robot reports itself disarmed"
                         + (" by its watchdog" if m.status & P.STATUS_WATCHDOG else "") + "; re-arming")
-        if core.t0_us is None and not opt.passive and time.perf_counter() - w.started > opt.handshake_timeout_s:
+        if not core.started and not opt.passive and time.perf_counter() - w.started > opt.handshake_timeout_s:
             raise LinkFailure(f"the robot on {opt.port} did not arm within {opt.handshake_timeout_s:g} s")
 
     def _recover(self, cause: str) -> bool:

@@ -21,7 +21,7 @@ from twin.scenario import Scenario, from_dict
 
 from . import protocol as P
 from .host import HostCore
-from .session import EVENT, RX, SessionError, read_session
+from .session import EVENT, RX, TX, SessionError, read_session
 
 
 def scenario_from_meta(meta: dict) -> Scenario:
@@ -39,6 +39,8 @@ def scenario_from_meta(meta: dict) -> Scenario:
 def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
     """(core, result, truncated). Raises SessionError for a file that is not a usable session."""
     meta, records, truncated = read_session(path)
+    if meta.get("dialect") == "ros_arduino_bridge":
+        return _replay_text(path, meta, records, truncated, sinks)
     if meta.get("protocol_version") != P.PROTOCOL_VERSION or meta.get("layout_hash") != P.LAYOUT_HASH:
         raise SessionError(f"{path} was recorded with protocol version {meta.get('protocol_version')} "
                            f"(layout {meta.get('layout_hash')}); this twin reads version {P.PROTOCOL_VERSION}")
@@ -57,9 +59,17 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
             frames.append((kind, t, data))
     if info is None:
         raise SessionError(f"{path} holds no INFO frame from the robot: the handshake never completed")
+    setpoints = None
+    if meta.get("excite"):  # the characterisation routine it drove, rebuilt from its header
+        from twin.excite import excitation
+        from twin.model import load_robot
+
+        ex = meta["excite"]
+        setpoints = excitation(float(ex["duration_s"]), in_place=bool(ex["in_place"]),
+                               wheel_speed_max_rad_s=load_robot(scenario.model).numerics["wheel_speed_max_rad_s"])
     core = HostCore(scenario, info, duration_s=float(meta["duration_s"]), wall_t0=float(meta["started_wall"]),
                     start_on_armed=not meta.get("passive", False), shadow=bool(meta.get("shadow", True)),
-                    source="replay")
+                    source="replay", setpoints=setpoints)
     for s in sinks:
         s.on_start(core.record)
     in_control = False
@@ -79,6 +89,53 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
         if not in_control and not isinstance(m, P.GainsAck):
             continue  # gains acknowledged count wherever they came, as they did live
         out = core.on_frame(m, host_time_s=t)
+        if out is HostCore.FINISHED:
+            break
+        if out is not None:
+            core.publish(sinks)
+    result = core.result(wall_time_s=last_t)
+    for s in sinks:
+        s.on_finish(core.record, result)
+    return core, result, truncated
+
+
+def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) -> tuple[HostCore, object, bool]:
+    """A ROSArduinoBridge session: each `e` sent after the control start and its reply are
+    one sample, at the request's recorded time (the live host's very number); a `u` with
+    its `OK` sets the gains, as it did live."""
+    from .host import RobotLink, RobotSample
+
+    scenario = scenario_from_meta(meta)
+    link_meta = meta.get("link") or {}
+    link = RobotLink(dict(link_meta.get("firmware_settings") or {}), link_meta.get("control_rate_hz"))
+    core = HostCore(scenario, link, duration_s=float(meta["duration_s"]), wall_t0=float(meta["started_wall"]),
+                    start_on_armed=False, shadow=bool(meta.get("shadow", True)), source="replay")
+    for s in sinks:
+        s.on_start(core.record)
+    in_control, pending, last_t = False, None, 0.0
+    for kind, t, data in records:
+        last_t = t
+        if kind == EVENT:
+            in_control = in_control or data.get("kind") == "control_start"
+            continue
+        if kind == TX:
+            pending = (t, bytes(data).strip())
+            continue
+        if kind != RX or pending is None:
+            continue
+        t_req, line = pending
+        pending = None
+        reply = bytes(data).decode("ascii", "replace").strip()
+        if line.startswith(b"u ") and reply == "OK":
+            kp, kd, ki, ko = (int(x) for x in line[2:].split(b":"))
+            core.set_gains(kp=kp, kd=kd, ki=ki, ko=ko)
+        if not in_control or line != b"e":
+            continue
+        try:
+            left, right = (int(x) for x in reply.split(" "))
+        except ValueError:
+            raise SessionError(f"{path}: a reply to 'e' that does not parse: {reply!r}") from None
+        out = core.on_sample(RobotSample(t_req, left, right), host_time_s=t_req)
         if out is HostCore.FINISHED:
             break
         if out is not None:

@@ -44,6 +44,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import serial
@@ -274,6 +275,11 @@ class RabClient:
         self.url = url
         self.timeout_s = timeout_s
         self.latency_s: collections.deque[float] = collections.deque(maxlen=100_000)
+        #: what a session recorder sees: on_send(t, line bytes), on_receive(t, reply bytes),
+        #: t from time.perf_counter; last_send_t is the last request's t
+        self.on_send: Any = None
+        self.on_receive: Any = None
+        self.last_send_t = 0.0
 
     @classmethod
     def open(cls, url: str, *, baud: int = 57600, timeout_s: float = 1.0) -> RabClient:
@@ -300,9 +306,14 @@ class RabClient:
         p.timeout = self.timeout_s if timeout_s is None else timeout_s
         try:
             p.reset_input_buffer()  # a late reply to an earlier line must not answer this one
-            t0 = time.perf_counter()
-            p.write(line.encode("ascii") + b"\r")
+            wire = line.encode("ascii") + b"\r"
+            t0 = self.last_send_t = time.perf_counter()
+            if self.on_send is not None:
+                self.on_send(t0, wire)
+            p.write(wire)
             got = p.read_until(b"\n")
+            if self.on_receive is not None:
+                self.on_receive(time.perf_counter(), bytes(got))
         except (serial.SerialException, OSError) as e:
             raise LinkFailure(f"serial port {self.url}: {e}") from None
         if not got.endswith(b"\n"):

@@ -32,8 +32,7 @@ try:
 except CFirmwareUnavailable as e:  # no cc: the module says why and runs nothing
     pytest.skip(f"{e} (.ci/run installs it)", allow_module_level=True)
 
-from test_fuzz import _mutate
-from test_protocol import _parse_doc_examples
+from helpers import _mutate, _parse_doc_examples
 
 F32 = np.float32
 
@@ -387,7 +386,7 @@ def test_the_watchdog_counts_whole_microseconds_and_trips_only_past_its_period()
 
 
 def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
-    from test_hil import _await, _telemetry_after, emulator
+    from helpers import _await, _telemetry_after, emulator
 
     from hil.link import Link
 
@@ -420,7 +419,7 @@ def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
 
 def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str):
     """(metrics, log) of one `twin hil` run, or (None, the error line) when its link failed."""
-    from test_hil import _last_json
+    from helpers import _last_json
 
     from twin.cli import main
 
@@ -438,7 +437,7 @@ def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, spee
 
 def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -> float:
     runs = {}
-    for fw in ("python", "c"):
+    for fw in ("dspic", "c"):
         # a run in which the machine stalled the host past the watchdog (two cores shared
         # by several test runs do) compares a braked robot, not a firmware: run it again
         for attempt in range(3):
@@ -456,7 +455,7 @@ def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -
         assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["resyncs"] == 0, (fw, link)
         assert link["emulator"]["rx_crc_failures"] == 0 and link["emulator"]["stale_commands"] == 0, (fw, link)
         runs[fw] = log
-    a, b = runs["python"], runs["c"]
+    a, b = runs["dspic"], runs["c"]
     d = math.hypot(a["x"][-1] - b["x"][-1], a["y"][-1] - b["y"][-1])
     print(f"\n{scenario} {duration} s: C firmware ends {d * 1e3:.3f} mm from the Python firmware")
     return d
@@ -478,7 +477,7 @@ def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, caps
 
 
 def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
-    from test_reliability import TWIN, _finish, _start_emulator, _wait_for_control
+    from helpers import TWIN, _finish, _start_emulator, _wait_for_control
 
     session = tmp_path / "s.twinsession"
     emu, port = _start_emulator("circle", "--speed", "1", "--firmware", "c")
@@ -524,7 +523,7 @@ def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
 def test_sil_injected_faults_are_counted_on_both_sides():
     """test_hil's fault test against the C firmware: the emulator's faults are applied to
     the C core's frames on their way out and to the host's on their way in."""
-    from test_hil import _await, _report, emulator
+    from helpers import _await, _report, emulator
 
     from hil.link import Link
 

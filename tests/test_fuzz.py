@@ -12,6 +12,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
+from helpers import _mutate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -57,24 +58,6 @@ def test_frames_in_any_garbage_and_chunking_come_out(parts, tail, cuts):
     want = [(m, s) for _, m, s in parts]
     it = iter(got)
     assert all(w in it for w in want), "a valid frame was lost"  # want is a subsequence of got
-
-
-def _mutate(wire: bytes, rng) -> bytes:
-    b = bytearray(wire)
-    kind = rng.integers(0, 4)
-    if kind == 0:  # flip 1 to 3 bits inside the frame
-        for _ in range(int(rng.integers(1, 4))):
-            i = int(rng.integers(1, len(b) - 1))
-            b[i] ^= 1 << int(rng.integers(0, 8))
-    elif kind == 1:  # truncated: the tail lost
-        b = b[: int(rng.integers(2, len(b) - 1))] + b"\x00"
-    elif kind == 2:  # a byte inserted
-        i = int(rng.integers(1, len(b) - 1))
-        b[i:i] = bytes([int(rng.integers(1, 256))])
-    else:  # a byte dropped
-        i = int(rng.integers(1, len(b) - 1))
-        del b[i]
-    return bytes(b)
 
 
 def test_seeded_stress(request):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import shutil
@@ -14,57 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import WALL_KEYS, _await, _last_json, _report, _telemetry_after, emulator
 
 from hil import protocol as P
 from hil.link import Link
 from hil.session import read_session
 from twin.cli import main
-
-WALL_KEYS = {"wall_time_s", "real_time_factor", "link", "replay"}
-
-
-@contextlib.contextmanager
-def emulator(*args: str, port: str | None = None):
-    cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--json"]
-    if port is not None:
-        cmd += ["--port", port]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("PORT "), (line, proc.stderr.read() if proc.poll() is not None else "")
-        proc.port = line.split()[1]
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        proc.report = proc.stdout.read()
-        proc.stdout.close()
-        proc.stderr.close()
-
-
-def _report(proc) -> dict:
-    return json.loads(proc.report.strip().splitlines()[-1])
-
-
-def _await(link: Link, cls, timeout_s: float = 2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        item = link.recv(timeout_s=0.1)
-        if item is not None and isinstance(item[1].message, cls):
-            return item[1]
-    raise AssertionError(f"no {cls.__name__} within {timeout_s} s")
-
-
-def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
-    while True:
-        m = _await(link, P.Telemetry).message
-        if m.robot_time_us >= robot_time_s * 1e6:
-            return m
 
 
 def test_handshake_and_set_gains_really_change_the_pids():
@@ -174,12 +128,6 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
         assert np.array_equal(live[col], again[col], equal_nan=True), col
 
 
-def _last_json(capsys) -> str:
-    out = capsys.readouterr().out
-    start = out.index("{")
-    return out[start:]
-
-
 def test_injected_faults_are_counted_on_both_sides():
     with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7") as emu:
         link = Link.open(emu.port)
@@ -271,7 +219,7 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
                "--reconnect", "10", "--record", str(session), "--json"]
         hostp = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            from test_reliability import _wait_for_control
+            from helpers import _wait_for_control
 
             _wait_for_control(session, seconds_of_control=2.0)
             socat.terminate()
@@ -300,7 +248,7 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
 
 
 def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
-    from test_rerun import read_rrd
+    from helpers import read_rrd
 
     live_rrd, again_rrd, session = tmp_path / "live.rrd", tmp_path / "again.rrd", tmp_path / "s.twinsession"
     assert main(["hil", "circle", "--duration", "4", "--speed", "5", "--rrd", str(live_rrd),

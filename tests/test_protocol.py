@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import re
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import _parse_doc_examples
 
 from hil import protocol as P
 
@@ -134,18 +134,6 @@ def test_sequence_gaps_and_serial_number_order():
     assert c.gaps == 2  # 1 and 2 missing, across the wrap
     assert P.seq_newer(0, 65535) and not P.seq_newer(65535, 0) and P.seq_newer(5, None)
     assert not P.seq_newer(7, 7)
-
-
-def _parse_doc_examples():
-    text = (ROOT / "docs" / "protocol.md").read_text()
-    blocks = re.findall(r"```frame\n(.*?)```", text, re.S)
-    out = []
-    for b in blocks:
-        head, body, wire = b.strip().splitlines()
-        name, *fields = head.split()
-        kv = dict(f.split("=") for f in fields)
-        out.append((name, kv, bytes.fromhex(body.removeprefix("body ")), bytes.fromhex(wire.removeprefix("wire "))))
-    return out
 
 
 def test_the_documents_own_examples_decode():

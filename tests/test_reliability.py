@@ -9,35 +9,19 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from helpers import TWIN, _finish, _start_emulator, _wait_for_control
 
 from hil import protocol as P
-from hil.session import EVENT, RX, SessionError, read_session
+from hil.session import EVENT, RX, read_session
 from twin.cli import main
-
-TWIN = [sys.executable, "-m", "twin.cli"]
 
 
 def _json(out: str) -> dict:
     return json.loads(out[out.index("{"):])
-
-
-def _start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([*TWIN, "emulate", *args, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    line = proc.stdout.readline()
-    assert line.startswith("PORT "), proc.stderr.read()
-    return proc, line.split()[1]
-
-
-def _finish(proc: subprocess.Popen) -> tuple[str, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    return proc.communicate(timeout=15)
 
 
 def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
@@ -67,22 +51,6 @@ def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
           f"garbled injected, robot counted {emu['rx_seq_gaps']} gaps and {emu['rx_crc_failures']} rejected; "
           f"lateral error mean last 20 s {faulty['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm "
           f"(clean {clean['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm)")
-
-
-def _wait_for_control(session: Path, *, seconds_of_control: float = 1.0, timeout_s: float = 60.0) -> None:
-    """Until the host's session file shows it in control for a while: a loaded machine
-    may take seconds to start a process, and a fault before control is another test."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            _, records, _ = read_session(session)
-        except SessionError:  # not written yet
-            records = []
-        start = next((t for k, t, d in records if k == EVENT and d["kind"] == "control_start"), None)
-        if start is not None and any(k == RX and t > start + seconds_of_control for k, t, _ in records):
-            return
-        time.sleep(0.05)
-    raise AssertionError("the host never took control")
 
 
 def _detection_s(session: Path) -> tuple[float, str]:

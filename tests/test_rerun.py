@@ -17,51 +17,17 @@ import sys
 import time
 import urllib.request
 import warnings
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import read_rrd
 
 from twin.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 DURATION_S = 75.0  # the Lissajous block starts at 70 s and ends at 71.5 s
 CONTROL_HZ, DISPLAY_HZ = 100, 50
-
-
-def read_rrd(path: Path) -> dict:
-    """entity path -> {"static": bool, "t": sim_time in s, "columns": {name: list}}, with
-    the temporal rows of all chunks of an entity concatenated in time order."""
-    from rerun.chunk import RrdReader
-
-    out: dict = defaultdict(lambda: {"static": False, "t": [], "columns": defaultdict(list), "timelines": set()})
-    for chunk in RrdReader(path).stream():
-        e = out[chunk.entity_path]
-        rb = chunk.to_record_batch()
-        if chunk.is_static:
-            e["static"] = True
-            for name in rb.schema.names:
-                if ":" in name:
-                    e["columns"]["static:" + name] = rb.column(name).to_pylist()
-            continue
-        e["timelines"] |= set(chunk.timeline_names)
-        t = rb.column("sim_time").cast("int64").to_numpy() / 1e9
-        e["t"].append(t)
-        for name in rb.schema.names:
-            if ":" in name:
-                e["columns"][name].append(rb.column(name).to_pylist())
-    for e in out.values():
-        if e["t"]:
-            order = np.argsort(np.concatenate(e["t"]), kind="stable")
-            e["t"] = np.concatenate(e["t"])[order]
-            for k, parts in list(e["columns"].items()):
-                if not k.startswith("static:"):
-                    flat = [x for p in parts for x in p]
-                    e["columns"][k] = [flat[i] for i in order] if len(flat) == len(order) else flat
-        else:
-            e["t"] = np.array([])
-    return dict(out)
 
 
 @pytest.fixture(scope="module")

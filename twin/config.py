@@ -8,7 +8,8 @@ Where each number comes from, in order: the scenario (a TOML key or `--set`), el
 model's `<custom><numeric>` entries (every physical default: supply voltage, encoder
 resolution, the firmware and control rates, the watchdog, the chassis limits), else
 the one software default each has (the paper's gains: `controllers.lyapunov.LyapunovParams`
-for K1 and K2, the firmware kind's config class for its own). `twin sim`, the batch, the
+for K1 and K2, the firmware kind's config class for its own, and its `host_rate_hz` where
+the firmware has a command period of its own). `twin sim`, the batch, the
 emulator and the HIL host all build their parts from a RunConfig, so none of them
 repeats a default or a rule. Checks that need the model (the clocks' divisibility)
 raise `ScenarioError` here, before anything runs.
@@ -107,7 +108,8 @@ def resolve(scenario: Scenario, robot: Robot, *, control_rate_hz: float | None =
         spec = replace(spec, settings=tuple({**dict(spec.settings), **firmware_overrides}.items()))
     fw = resolve_config(spec, num)
     dt = float(robot.model.opt.timestep)
-    rate = control_rate_hz or sc.control_rate_hz or num["control_rate_hz"]
+    # a firmware whose command period is its own (ROSArduinoBridge's PID frame) says so
+    rate = control_rate_hz or sc.control_rate_hz or getattr(fw, "host_rate_hz", None) or num["control_rate_hz"]
     spt = divides(fw.period_s, dt)
     if spt is None:
         raise ScenarioError(f"the firmware period must be a whole number of physics steps, got "

@@ -121,6 +121,12 @@ class RosArduinoBridgeConfig:
         return self.pid_interval_ms / 1000.0
 
     @property
+    def host_rate_hz(self) -> float:
+        """The host's natural rate: one `m` per PID frame (30.3 Hz), what a run uses unless
+        the scenario sets timing.control_rate_hz (diffdrive_arduino's example: 10 Hz)."""
+        return 1.0 / self.frame_s
+
+    @property
     def rate_hz(self) -> float:
         """Today's Plant reads the firmware period as a rate."""
         return 1.0 / self.period_s
@@ -473,6 +479,10 @@ class RosArduinoBridge:
     def set_pid(self, kp: int, kd: int, ki: int, ko: int) -> None:
         """What a `u kp:kd:ki:ko` does, for a run without the wire."""
         self.kp, self.kd, self.ki, self.ko = (wrap(int(g), self.config.int_bits) for g in (kp, kd, ki, ko))
+
+    def set_gains(self, *, kp: int, kd: int, ki: int, ko: int) -> None:
+        """The plug-in's name for `set_pid` (the HIL shadow calls it by name)."""
+        self.set_pid(kp, kd, ki, ko)
 
     def set_speeds_ticks(self, left: int, right: int, *, now_s: float) -> None:
         """What an `m left right` does, for a run without the wire (twin sim)."""

@@ -1,0 +1,172 @@
+"""What the tests share: starting the emulator, awaiting frames, waiting on a session,
+reading a recording back. One module, so a change of how the emulator starts is made once."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from hil import protocol as P
+from hil.link import Link
+from hil.session import EVENT, RX, SessionError, read_session
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _parse_doc_examples():
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    blocks = re.findall(r"```frame\n(.*?)```", text, re.S)
+    out = []
+    for b in blocks:
+        head, body, wire = b.strip().splitlines()
+        name, *fields = head.split()
+        kv = dict(f.split("=") for f in fields)
+        out.append((name, kv, bytes.fromhex(body.removeprefix("body ")), bytes.fromhex(wire.removeprefix("wire "))))
+    return out
+
+
+def _mutate(wire: bytes, rng) -> bytes:
+    b = bytearray(wire)
+    kind = rng.integers(0, 4)
+    if kind == 0:  # flip 1 to 3 bits inside the frame
+        for _ in range(int(rng.integers(1, 4))):
+            i = int(rng.integers(1, len(b) - 1))
+            b[i] ^= 1 << int(rng.integers(0, 8))
+    elif kind == 1:  # truncated: the tail lost
+        b = b[: int(rng.integers(2, len(b) - 1))] + b"\x00"
+    elif kind == 2:  # a byte inserted
+        i = int(rng.integers(1, len(b) - 1))
+        b[i:i] = bytes([int(rng.integers(1, 256))])
+    else:  # a byte dropped
+        i = int(rng.integers(1, len(b) - 1))
+        del b[i]
+    return bytes(b)
+
+
+def read_rrd(path: Path) -> dict:
+    """entity path -> {"static": bool, "t": sim_time in s, "columns": {name: list}}, with
+    the temporal rows of all chunks of an entity concatenated in time order."""
+    from rerun.chunk import RrdReader
+
+    out: dict = defaultdict(lambda: {"static": False, "t": [], "columns": defaultdict(list), "timelines": set()})
+    for chunk in RrdReader(path).stream():
+        e = out[chunk.entity_path]
+        rb = chunk.to_record_batch()
+        if chunk.is_static:
+            e["static"] = True
+            for name in rb.schema.names:
+                if ":" in name:
+                    e["columns"]["static:" + name] = rb.column(name).to_pylist()
+            continue
+        e["timelines"] |= set(chunk.timeline_names)
+        t = rb.column("sim_time").cast("int64").to_numpy() / 1e9
+        e["t"].append(t)
+        for name in rb.schema.names:
+            if ":" in name:
+                e["columns"][name].append(rb.column(name).to_pylist())
+    for e in out.values():
+        if e["t"]:
+            order = np.argsort(np.concatenate(e["t"]), kind="stable")
+            e["t"] = np.concatenate(e["t"])[order]
+            for k, parts in list(e["columns"].items()):
+                if not k.startswith("static:"):
+                    flat = [x for p in parts for x in p]
+                    e["columns"][k] = [flat[i] for i in order] if len(flat) == len(order) else flat
+        else:
+            e["t"] = np.array([])
+    return dict(out)
+
+
+TWIN = [sys.executable, "-m", "twin.cli"]
+
+
+def _start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([*TWIN, "emulate", *args, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    line = proc.stdout.readline()
+    assert line.startswith("PORT "), proc.stderr.read()
+    return proc, line.split()[1]
+
+
+def _finish(proc: subprocess.Popen) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=15)
+
+
+def _wait_for_control(session: Path, *, seconds_of_control: float = 1.0, timeout_s: float = 60.0) -> None:
+    """Until the host's session file shows it in control for a while: a loaded machine
+    may take seconds to start a process, and a fault before control is another test."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            _, records, _ = read_session(session)
+        except SessionError:  # not written yet
+            records = []
+        start = next((t for k, t, d in records if k == EVENT and d["kind"] == "control_start"), None)
+        if start is not None and any(k == RX and t > start + seconds_of_control for k, t, _ in records):
+            return
+        time.sleep(0.05)
+    raise AssertionError("the host never took control")
+
+
+WALL_KEYS = {"wall_time_s", "real_time_factor", "link", "replay"}
+
+
+@contextlib.contextmanager
+def emulator(*args: str, port: str | None = None):
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--json"]
+    if port is not None:
+        cmd += ["--port", port]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("PORT "), (line, proc.stderr.read() if proc.poll() is not None else "")
+        proc.port = line.split()[1]
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        proc.report = proc.stdout.read()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def _report(proc) -> dict:
+    return json.loads(proc.report.strip().splitlines()[-1])
+
+
+def _await(link: Link, cls, timeout_s: float = 2.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        item = link.recv(timeout_s=0.1)
+        if item is not None and isinstance(item[1].message, cls):
+            return item[1]
+    raise AssertionError(f"no {cls.__name__} within {timeout_s} s")
+
+
+def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
+    while True:
+        m = _await(link, P.Telemetry).message
+        if m.robot_time_us >= robot_time_s * 1e6:
+            return m
+
+
+def _last_json(capsys) -> str:
+    out = capsys.readouterr().out
+    start = out.index("{")
+    return out[start:]
