@@ -1,0 +1,145 @@
+"""HIL beyond the paper's protocol: a ROSArduinoBridge board driven by the law, and a
+session recorded with --excite calibrating the twin to a robot it does not match."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+from helpers import WALL_KEYS, _finish, _last_json, _start_emulator
+
+from twin.cli import main
+
+HAS_SYSID = importlib.util.find_spec("scipy") is not None and importlib.util.find_spec("absl") is not None
+
+
+def test_the_law_drives_a_ros_arduino_bridge_board_and_replay_is_the_live_run(tmp_path, capsys):
+    session = tmp_path / "rab.twinsession"
+    assert main(["hil", "hypotrochoid", "--firmware", "ros_arduino_bridge", "--duration", "20",
+                 "--record", str(session), "--json"]) == 0
+    live = json.loads(_last_json(capsys))
+    link = live["link"]
+    assert live["firmware"] == "ros_arduino_bridge" and link["dialect"] == "ros_arduino_bridge"
+    # one command per 33 ms PID frame, kept at 95 % or better on a loaded machine
+    assert link["control_rate_hz"] >= 0.95 * link["control_rate_hz_asked"] == pytest.approx(0.95 * 1000 / 33)
+    # never faster than the wire: e and its reply are 16 bytes at 57600 baud, 2.8 ms
+    assert link["reply_ms_median"] > 10 * 10 / 57600 * 1e3
+    # it tracks: from the 0.52 m start offset to within 20 cm of the path (measured 16 cm
+    # at 20 s through odometry; the paper's protocol: 16 cm)
+    assert live["path_error_final_m"] < 0.2 and live["rho_final_m"] < live["V_initial"] + 1
+    assert main(["replay", str(session), "--json"]) == 0
+    replayed = json.loads(_last_json(capsys))
+    assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
+        {k: v for k, v in live.items() if k not in WALL_KEYS}
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--gains", "20:12:0.5:50"], "four integers"),
+    (["--gains", "0.1,0.2,0"], "four integers"),
+    (["--excite"], "--excite is for our protocol"),
+])
+def test_ros_arduino_bridge_refuses_what_it_cannot_do(capsys, args, words):
+    assert main(["hil", "line", "--firmware", "ros_arduino_bridge", "--duration", "1", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+
+
+@pytest.mark.skipif(not HAS_SYSID, reason="mujoco.sysid's dependencies are the sysid extra: "
+                                          "pip install '.[sysid]' (CI installs it)")
+def test_an_excite_session_calibrates_the_twin_to_a_robot_it_does_not_match(tmp_path, capsys):
+    from twin.calibrate import write_model
+    from twin.model import load_robot
+
+    nominal = load_robot("scene")
+    hidden = {"motor_resistance_ohm": float(nominal.motor_resistance[0]) * 1.2,
+              "motor_constant_nm_a": float(nominal.motor_constant[0]) * 0.9,
+              "rotor_armature_kgm2": float(nominal.model.actuator_armature[nominal.left.actuator]) * 1.25}
+    robot_xml = write_model(hidden, tmp_path / "hidden.xml")[0]
+    # the emulated robot is the hidden one; the host's twin is the nominal model
+    emu, port = _start_emulator("circle", "--set", f'model="{robot_xml}"', "--telemetry-rate", "200",
+                                "--speed", "4")
+    session = tmp_path / "excite.twinsession"
+    try:
+        assert main(["hil", "circle", "--port", port, "--excite", "--duration", "30", "--record", str(session),
+                     "--json"]) == 0
+    finally:
+        _finish(emu)
+    capsys.readouterr()
+    out = tmp_path / "calibrated.xml"
+    assert main(["calibrate", str(session), "--out", str(out), "--json"]) == 0
+    cal = json.loads(_last_json(capsys))
+    par = cal["parameters"]
+    free = [n for n, p in par.items() if p["fixed"] is None]
+    assert set(hidden) <= set(free)
+    for name, value in hidden.items():
+        # the task's bound: what is reported identifiable comes back within 5 %
+        assert par[name]["value"] == pytest.approx(value, rel=0.05), name
+        assert par[name]["interval_95"] < 0.05 * value
+    assert cal["rms_counts_after"] < 0.1 * cal["rms_counts_before"]
+    fitted = load_robot(out)
+    assert np.allclose(fitted.motor_resistance, par["motor_resistance_ohm"]["value"], rtol=1e-5)
+
+
+def test_calibrate_refuses_bad_input_in_one_line(tmp_path, capsys):
+    torn = tmp_path / "torn.twinsession"
+    torn.write_bytes(b"TWIN-SESSION 1\n\x01")
+    foreign = tmp_path / "notes.twinsession"
+    foreign.write_text("hello")
+    for args, words in ((["calibrate", str(foreign)], "not a twin session file"),
+                        (["calibrate", str(torn)], "no session header"),
+                        (["calibrate", str(tmp_path / "none.twinsession")], "does not exist"),
+                        (["calibrate", str(foreign), "--params", "motor_resistence_ohm"], "did you mean")):
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], (args, err)
+
+
+def test_a_session_that_excites_too_little_is_one_line(tmp_path, capsys):
+    session = tmp_path / "still.twinsession"
+    # the law on a line, but telemetry at the firmware rate: a session calibrate can read,
+    # with the robot barely moving
+    assert main(["hil", "line", "--duration", "2", "--speed", "4", "--telemetry-rate", "200",
+                 "--set", "trajectory.speed_m_s=0.01", "--record", str(session), "--json"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(session)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ("excite" in err[0] or "travel" in err[0] or "turn" in err[0]), err
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_SYSID, reason="mujoco.sysid's dependencies are the sysid extra: "
+                                          "pip install '.[sysid]' (CI installs it)")
+def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_path, capsys):
+    """Calibrate on a 30 s excite session of a robot 20-25 % off the twin, then run a fresh
+    60 s hypotrochoid against that robot twice: the shadow on the nominal model, and on
+    the calibrated one."""
+    from twin.calibrate import write_model
+    from twin.model import load_robot
+
+    nominal = load_robot("scene")
+    hidden = {"motor_resistance_ohm": float(nominal.motor_resistance[0]) * 1.2,
+              "motor_constant_nm_a": float(nominal.motor_constant[0]) * 0.9,
+              "rotor_armature_kgm2": float(nominal.model.actuator_armature[nominal.left.actuator]) * 1.25}
+    robot_xml = write_model(hidden, tmp_path / "hidden.xml")[0]
+
+    def run(*args: str, tel: str = "100") -> dict:
+        emu, port = _start_emulator(args[0], "--set", f'model="{robot_xml}"', "--telemetry-rate", tel,
+                                    "--speed", "2")
+        try:
+            assert main(["hil", *args, "--port", port, "--json"]) == 0
+        finally:
+            _finish(emu)
+        return json.loads(_last_json(capsys))
+
+    session = tmp_path / "excite.twinsession"
+    run("circle", "--excite", "--duration", "30", "--record", str(session), tel="200")
+    assert main(["calibrate", str(session), "--out", str(tmp_path / "calibrated.xml")]) == 0
+    capsys.readouterr()
+    plain = run("hypotrochoid", "--duration", "60")["shadow"]["position_divergence_max_m"]
+    fitted = run("hypotrochoid", "--duration", "60", "--set",
+                 f'model="{tmp_path / "calibrated.xml"}"')["shadow"]["position_divergence_max_m"]
+    print(f"\nshadow divergence over 60 s: nominal {plain * 1e3:.2f} mm, calibrated {fitted * 1e3:.3f} mm")
+    # the task's target: within 1 mm once calibrated; and the nominal twin well beyond it
+    assert fitted < 1e-3 and plain > 5 * fitted
