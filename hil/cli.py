@@ -72,6 +72,12 @@ def _firmware_kind(args: argparse.Namespace, scenario) -> str:
     return args.firmware or scenario.firmware.kind
 
 
+def _overrides(args: argparse.Namespace) -> list[str]:
+    """--set items, with --firmware first as the scenario's firmware kind, so the other
+    [firmware] keys are checked against the kind that runs."""
+    return ([f"firmware.kind={args.firmware!r}"] if args.firmware else []) + list(args.set)
+
+
 def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
     g = p.add_argument_group("the emulated robot" + (" (when --port is not given)" if for_host else ""))
     g.add_argument("--speed", type=_positive("--speed"), default=1.0, metavar="N",
@@ -177,7 +183,7 @@ def register(sub) -> None:
 def cmd_emulate(args: argparse.Namespace) -> int:
     from .emulator import Emulator, EmulatorOptions, RawPort, install_signal_handlers
 
-    scenario = run_scenario(args.scenario, args.set, duration=None)
+    scenario = run_scenario(args.scenario, _overrides(args), duration=None)
     if _firmware_kind(args, scenario) == "ros_arduino_bridge":
         return _emulate_text(args, scenario)
     port = None
@@ -287,7 +293,7 @@ def _stop_emulator(proc: subprocess.Popen | None) -> dict | None:
 def cmd_hil(args: argparse.Namespace) -> int:
     from .host import Host, HostOptions
 
-    raw = scenario_raw(args.scenario, args.set, duration=args.duration)
+    raw = scenario_raw(args.scenario, _overrides(args), duration=args.duration)
     scenario = from_dict(copy.deepcopy(raw))
     kind = _firmware_kind(args, scenario)
     if args.record is not None:

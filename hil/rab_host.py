@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from twin.config import resolve
-from twin.firmwares import FirmwareSpec
+from twin.firmwares import with_kind
 from twin.firmwares.ros_arduino_bridge import RosArduinoBridgeConfig, SpeedToTicks
 from twin.model import load_robot
 from twin.scenario import Scenario
@@ -43,9 +43,7 @@ DIALECT = "ros_arduino_bridge"
 def as_rab(scenario: Scenario) -> Scenario:
     """The scenario with the ROSArduinoBridge firmware kind (its own [firmware] keys kept
     when it already names that kind)."""
-    if scenario.firmware.kind == RosArduinoBridgeConfig.kind:
-        return scenario
-    return replace(scenario, firmware=FirmwareSpec(RosArduinoBridgeConfig.kind))
+    return replace(scenario, firmware=with_kind(scenario.firmware, RosArduinoBridgeConfig.kind))
 
 
 def robot_link(scenario: Scenario, *, encoder_cpr: int | None = None) -> RobotLink:

@@ -26,21 +26,18 @@ was built without USE_BASE, or without the command), and a reply that does not p
 The link has no CRC, no sequence numbers and no robot clock: docs/ros_arduino_bridge.md
 says what that costs.
 
-`TickLoop` is the host's control period for this dialect (counts -> odometry ->
-`tracking_step` -> ticks per frame); `simulate` runs it against the firmware model in
-the same process, to measure what the dialect costs in tracking without a wire.
+The host's control loop for this dialect is `hil.rab_host.RabHost` (`twin hil
+--firmware ros_arduino_bridge`); without a wire, `twin sim --set
+firmware.kind=ros_arduino_bridge` runs the same firmware model under the same law.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
-import json
 import math
 import os
 import select
-import signal
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -49,15 +46,12 @@ from typing import Any
 import numpy as np
 import serial
 
-from controllers.lyapunov import tracking_error
-from twin.config import resolve, tracking_params
-from twin.firmwares import FirmwareSpec, model_config
-from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig, SpeedToTicks
+from twin.config import resolve
+from twin.firmwares import with_kind
+from twin.firmwares.ros_arduino_bridge import RosArduinoBridge, RosArduinoBridgeConfig
 from twin.model import load_robot
 from twin.plant import Plant
-from twin.record import Record
-from twin.scenario import Scenario, load_scenario
-from twin.step import ControlParams, ControlState, Observation, control_step
+from twin.scenario import Scenario
 
 from .emulator import PortGone, RawPort
 from .host import HilInputError, LinkFailure
@@ -99,8 +93,7 @@ class RabEmulator:
                                   ("raw_pwm_command", opt.raw_pwm_command)) if v is not None}
         set_here = opt.encoder_cpr is not None or sc.firmware.get("encoder_cpr") is not None
         self.cpr_source = "set" if set_here else "the model's"
-        if sc.firmware.kind != RosArduinoBridgeConfig.kind:
-            sc = replace(sc, firmware=FirmwareSpec(RosArduinoBridgeConfig.kind))
+        sc = replace(sc, firmware=with_kind(sc.firmware, RosArduinoBridgeConfig.kind))
         self.config = resolve(sc, self.robot, firmware_overrides=over).firmware
         self.firmware = RosArduinoBridge(self.config)
         # the plant counts at the firmware's encoder resolution (Plant takes it from the config)
@@ -421,206 +414,3 @@ def measure_latency(board: RabClient, *, n: int = 1000, drive_ticks: int = 300, 
     return {"e_ms_median": float(np.median(e)), "e_ms_p99": float(np.percentile(e, 99)),
             "e_wire_ms_median": float(np.median(wire)), "e_faster_than_wire": int(np.sum(np.array(e) < np.array(wire))),
             "m_ms_median": float(np.median(m)), "m_ms_p99": float(np.percentile(m, 99)), "baud": board.port.baudrate}
-
-
-# the host's control period for this dialect ----------------------------------------------
-
-
-class TickLoop:
-    """One control period of the host: counts (as `e` reports them) -> odometry -> law ->
-    ticks per frame (as `m` takes them). Dead reckoning runs on the host's clock: the
-    board has none."""
-
-    def __init__(self, scenario: Scenario, *, encoder_cpr: int, frame_s: float = 0.033, carry: bool = True) -> None:
-        self.scenario = sc = scenario
-        robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-        # the law on odometry only: a board like this has no external tracker
-        self.params = ControlParams(tracking_params(robot, sc), 2.0 * math.pi / encoder_cpr, truth=False)
-        self.state: ControlState | None = None
-        self.to_ticks = SpeedToTicks(encoder_cpr, frame_s, carry=carry)
-        self.record: Record | None = None
-
-    def step(self, t: float, counts_left: int, counts_right: int) -> tuple[int, int]:
-        """`twin.step.control_step` on the counts `e` gave; the ticks for `m`."""
-        sc = self.scenario
-        if self.state is None:
-            self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad, counts=(counts_left, counts_right))
-        ref = sc.trajectory.sample(t, unwrap=False)
-        self.record, self.state = control_step(t, ref, counts_left, counts_right, Observation(), self.state,
-                                               self.params)
-        return self.to_ticks(self.record.wL_cmd, self.record.wR_cmd)
-
-
-def run_over_wire(board: RabClient, scenario: Scenario, *, encoder_cpr: int, control_rate_hz: float = 10.0,
-                  duration_s: float | None = None, carry: bool = True) -> dict:
-    """The Lyapunov law driving a ROSArduinoBridge board: per control period `e`, dead
-    reckoning on the host's clock, the law, `m`. A reply that does not come is a lost
-    link: the run stops there (the board's own auto-stop halts it 2 s later; a last `m 0 0`
-    is tried). Returns the figures from the host's view (odometry, as the paper measured)."""
-    sc = scenario
-    loop = TickLoop(sc, encoder_cpr=encoder_cpr, carry=carry)
-    dur = sc.duration_s if duration_s is None else duration_s
-    period = 1.0 / control_rate_hz
-    board.reset_encoders()
-    rows = []
-    t0 = time.monotonic()
-    k = 0
-    try:
-        while True:
-            t = time.monotonic() - t0
-            if t >= dur:
-                break
-            left, right = board.read_encoders()
-            ticks = loop.step(t, left, right)
-            board.set_speeds_ticks(*ticks)
-            rec = loop.record
-            rows.append((t, rec.x_odom, rec.y_odom, rec.theta_odom, *ticks))
-            k += 1
-            time.sleep(max(0.0, t0 + k * period - time.monotonic()))
-    finally:
-        with contextlib.suppress(LinkFailure):
-            board.set_speeds_ticks(0, 0)
-    a = np.array(rows)
-    ref = sc.trajectory.sample(a[:, 0], unwrap=False)
-    _, X2, _ = tracking_error(ref.x, ref.y, ref.theta, a[:, 1], a[:, 2], a[:, 3])
-    lat = np.abs(X2)
-    last20 = a[:, 0] >= a[-1, 0] - 20.0
-    lat_ms = np.array(board.latency_s) * 1e3
-    return {"carry": carry, "encoder_cpr": encoder_cpr, "duration_s": float(a[-1, 0]),
-            "control_rate_hz_reached": (len(a) - 1) / (a[-1, 0] - a[0, 0]),
-            "odometry_lateral_error_mean_last_20s_m": float(np.mean(lat[last20])),
-            "odometry_lateral_error_final_m": float(lat[-1]),
-            "transaction_ms_median": float(np.median(lat_ms)), "transaction_ms_p99": float(np.percentile(lat_ms, 99))}
-
-
-def simulate(scenario: Scenario, *, duration_s: float | None = None, control_rate_hz: float = 10.0,
-             encoder_cpr: int | None = None, carry: bool = True) -> dict:
-    """The dialect's HIL loop without a wire: plant and firmware model in this process, the
-    host's `e`/`m` as function calls at `control_rate_hz`. Returns the true path and the
-    tracking figures: lateral error and path error (m) over the run's last quarter."""
-    from twin.metrics import path_error, reference_curve
-
-    sc = scenario
-    robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-    cpr = int(encoder_cpr or robot.encoder_cpr)
-    cfg = model_config(RosArduinoBridgeConfig.kind, model=sc.model, encoder_cpr=cpr)
-    fw = RosArduinoBridge(cfg)
-    plant = Plant(robot, fw, seed=sc.seed)
-    plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
-    loop = TickLoop(sc, encoder_cpr=cpr, frame_s=cfg.frame_s, carry=carry)
-    dur = sc.duration_s if duration_s is None else duration_s
-    per = round(1.0 / (control_rate_hz * fw.period_s))
-    n = round(dur * control_rate_hz)
-    rows = []
-    for j in range(n):
-        t = j * per * fw.period_s
-        left, right = loop.step(t, *fw.counts)
-        fw.set_speeds_ticks(left, right, now_s=t)
-        plant.advance(t, per)
-        x, y, th = plant.true_pose()
-        ref = sc.trajectory.sample(t + per * fw.period_s, unwrap=False)
-        rows.append((t + per * fw.period_s, x, y, th, ref.x, ref.y, ref.theta))
-    a = np.array(rows)
-    poly, tree = reference_curve(sc.trajectory, dur)
-    perr = path_error(a[:, 1:3], poly, tree=tree)
-    _, X2, _ = tracking_error(a[:, 4], a[:, 5], a[:, 6], a[:, 1], a[:, 2], a[:, 3])
-    lat = np.abs(X2)
-    last20 = a[:, 0] >= a[-1, 0] - 20.0
-    return {"carry": carry, "encoder_cpr": cpr, "control_rate_hz": control_rate_hz, "duration_s": dur,
-            "lateral_error_mean_last_20s_m": float(np.mean(lat[last20])), "lateral_error_final_m": float(lat[-1]),
-            "path_error_mean_last_20s_m": float(np.mean(perr[last20])),
-            "path_error_max_last_20s_m": float(perr[last20].max())}
-
-
-def open_loop_speed(w_rad_s: float, *, encoder_cpr: int, carry: bool, control_rate_hz: float = 10.0,
-                    duration_s: float = 6.0, scenario: str = "line") -> float:
-    """The mean wheel speed (rad/s, both wheels, the last half of the run) a constant
-    setpoint gets through `m`: what truncation costs where nothing closes the loop (a
-    ROS diff_drive_controller with `open_loop: true` integrates the commands as odometry)."""
-    sc = load_scenario(scenario)
-    robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
-    cfg = model_config(RosArduinoBridgeConfig.kind, model=sc.model, encoder_cpr=encoder_cpr)
-    fw = RosArduinoBridge(cfg)
-    plant = Plant(robot, fw, seed=0)
-    plant.reset(0.0, 0.0, 0.0)
-    conv = SpeedToTicks(encoder_cpr, cfg.frame_s, carry=carry)
-    per = round(1.0 / (control_rate_hz * fw.period_s))
-    n = round(duration_s * control_rate_hz)
-    half = None
-    for j in range(n):
-        t = j * per * fw.period_s
-        if j == n // 2:
-            half = (t, plant.data.qpos[robot.left.qpos] + plant.data.qpos[robot.right.qpos])
-        fw.set_speeds_ticks(*conv(w_rad_s, w_rad_s), now_s=t)
-        plant.advance(t, per)
-    t_end = n * per * fw.period_s
-    q_end = plant.data.qpos[robot.left.qpos] + plant.data.qpos[robot.right.qpos]
-    return float((q_end - half[1]) / 2.0 / (t_end - half[0]))
-
-
-# a command line for manual runs and the tests (the integrator wires `twin emulate`) ------
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.ros_arduino_bridge")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    em = sub.add_parser("emulate", help="the twin behind a pty, speaking ROSArduinoBridge")
-    em.add_argument("scenario", nargs="?", default="line")
-    em.add_argument("--port", default=None, help="a device path (e.g. one end of a socat pair); default a new pty")
-    em.add_argument("--encoder-cpr", type=int, default=None)
-    em.add_argument("--speed", type=float, default=1.0)
-    em.add_argument("--duration", type=float, default=None)
-    em.add_argument("--reset-on-open", action="store_true")
-    em.add_argument("--boot", type=float, default=1.6)
-    em.add_argument("--no-base", action="store_true", help="built without USE_BASE, as upstream ships")
-    em.add_argument("--json", action="store_true")
-    sm = sub.add_parser("simulate", help="the dialect's host loop against the firmware model, no wire")
-    sm.add_argument("scenario", nargs="?", default="hypotrochoid")
-    sm.add_argument("--encoder-cpr", type=int, default=None)
-    sm.add_argument("--rate", type=float, default=10.0)
-    sm.add_argument("--duration", type=float, default=None)
-    sm.add_argument("--truncate", action="store_true", help="diffdrive_arduino's truncation instead of the carry")
-    hl = sub.add_parser("hil", help="the law driving a ROSArduinoBridge board (or the emulator) on PORT")
-    hl.add_argument("scenario", nargs="?", default="hypotrochoid")
-    hl.add_argument("--port", required=True)
-    hl.add_argument("--encoder-cpr", type=int, required=True, help="the board's counts per wheel revolution")
-    hl.add_argument("--rate", type=float, default=10.0)
-    hl.add_argument("--duration", type=float, default=None)
-    hl.add_argument("--gains", default=None, help="kp:kd:ki:ko, integers, sent with u")
-    hl.add_argument("--truncate", action="store_true")
-    bn = sub.add_parser("bench", help="request-to-reply latency of e and m on PORT")
-    bn.add_argument("--port", required=True)
-    bn.add_argument("-n", type=int, default=1000)
-    a = ap.parse_args(argv)
-    if a.cmd == "bench":
-        with RabClient.open(a.port) as board:
-            board.connect()
-            print(json.dumps(measure_latency(board, n=a.n)))
-        return 0
-    if a.cmd == "hil":
-        with RabClient.open(a.port) as board:
-            board.connect()
-            if a.gains:
-                board.set_pid(*(float(g) for g in a.gains.split(":")))
-            print(json.dumps(run_over_wire(board, load_scenario(a.scenario), encoder_cpr=a.encoder_cpr,
-                                           control_rate_hz=a.rate, duration_s=a.duration, carry=not a.truncate)))
-        return 0
-    if a.cmd == "simulate":
-        print(json.dumps(simulate(load_scenario(a.scenario), duration_s=a.duration, control_rate_hz=a.rate,
-                                  encoder_cpr=a.encoder_cpr, carry=not a.truncate)))
-        return 0
-    opts = RabEmulatorOptions(speed=a.speed, duration_s=a.duration, encoder_cpr=a.encoder_cpr,
-                              reset_on_open=a.reset_on_open, boot_s=a.boot, use_base=not a.no_base)
-    emu = RabEmulator(load_scenario(a.scenario), opts, port_path=a.port)
-    signal.signal(signal.SIGTERM, emu.stop)
-    signal.signal(signal.SIGINT, emu.stop)
-    print(emu.banner(), file=sys.stderr, flush=True)
-    print("PORT", emu.port.path, flush=True)
-    stats = emu.run()
-    if a.json:
-        print(json.dumps(stats), flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

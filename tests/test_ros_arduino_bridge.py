@@ -241,7 +241,7 @@ def socat_pair(tmp_path):
 
 @contextlib.contextmanager
 def rab_emulator(*args: str):
-    cmd = [sys.executable, "-m", "hil.ros_arduino_bridge", "emulate", *args, "--json"]
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--firmware", "ros_arduino_bridge", "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -308,7 +308,8 @@ def _in_process_speeds(ticks, cpr: int, period_s: float) -> tuple[float, float]:
 
 @needs_socat
 def test_diffdrive_arduino_drives_the_emulator_over_socat(tmp_path):
-    with socat_pair(tmp_path) as (board, host), rab_emulator("line", "--port", board, "--encoder-cpr", "3436") as emu:
+    with (socat_pair(tmp_path) as (board, host),
+          rab_emulator("line", "--port", board, "--set", "firmware.encoder_cpr=3436") as emu):
         dd = DiffdriveArduino(host)
         try:
             dd.set_pid_values(20, 12, 0, 50)  # on_activate, once
@@ -393,7 +394,7 @@ def test_e_takes_what_the_wire_takes_at_57600():
 
 
 def test_the_client_tells_no_answer_invalid_command_and_bad_replies_apart(tmp_path):
-    with rab_emulator("line", "--no-base") as emu, RabClient.open(emu.port) as board:
+    with rab_emulator("line", "--set", "firmware.use_base=false") as emu, RabClient.open(emu.port) as board:
         with pytest.raises(InvalidCommand, match="USE_BASE"):
             board.connect(timeout_s=3.0)
         with pytest.raises(ValueError, match="kp must be an integer"):
@@ -425,7 +426,7 @@ def test_the_client_tells_no_answer_invalid_command_and_bad_replies_apart(tmp_pa
 
 
 def test_a_dtr_reset_keeps_the_first_reply_back_for_the_bootloader():
-    with rab_emulator("line", "--reset-on-open", "--boot", "1.5") as emu:
+    with rab_emulator("line", "--reset-on-open", "--boot-s", "1.5") as emu:
         t0 = time.monotonic()
         with RabClient.open(emu.port) as board:
             assert board.wait_for_board(timeout_s=5.0, poll_s=0.1) == 57600

@@ -149,3 +149,12 @@ def model_config(name: str = "dspic", *, model: str = "scene", **settings: Any) 
     from ..model import load_robot
 
     return resolve_config(FirmwareSpec(name, tuple(settings.items())), load_robot(model).numerics)
+
+
+def with_kind(spec: FirmwareSpec, name: str) -> FirmwareSpec:
+    """The spec for firmware kind `name`, keeping the settings that kind also has (an
+    encoder resolution stays one; a gain the other kind lacks is dropped)."""
+    if spec.kind == name:
+        return spec
+    keys = config_keys(name)
+    return FirmwareSpec(name, tuple((k, v) for k, v in spec.settings if k in keys))
