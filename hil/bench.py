@@ -197,6 +197,52 @@ def time_hil(robot_s: float) -> dict[str, Any]:
         emu.stdout.close()
 
 
+def time_calibrate() -> dict[str, Any] | None:
+    """Wall time of `twin calibrate` on a 30 s excitation session of a robot 20-25 % off
+    the twin (simulated, every firmware tick recorded): the fit alone, not the recording.
+    None where the sysid extra is missing."""
+    import importlib.util
+
+    if importlib.util.find_spec("scipy") is None or importlib.util.find_spec("absl") is None:
+        return None
+    from twin.calibrate import calibrate, record, write_model
+    from twin.excite import excitation
+    from twin.model import load_robot
+
+    nominal = load_robot("scene")
+    hidden = {"motor_resistance_ohm": float(nominal.motor_resistance[0]) * 1.2,
+              "motor_constant_nm_a": float(nominal.motor_constant[0]) * 0.9,
+              "rotor_armature_kgm2": float(nominal.model.actuator_armature[nominal.left.actuator]) * 1.25}
+    with tempfile.TemporaryDirectory() as tmp:
+        model = write_model(hidden, Path(tmp) / "hidden.xml")[0]
+        ex = excitation(30.0, wheel_speed_max_rad_s=nominal.numerics["wheel_speed_max_rad_s"])
+        rec = record(ex, ex.duration_s, model=model, name="bench")
+        t = time.perf_counter()
+        cal = calibrate([rec])
+        wall = time.perf_counter() - t
+    worst = max(abs(cal.values[n] / v - 1.0) for n, v in hidden.items())
+    return {"wall_s": wall, "worst_relative_error": worst, "free": list(cal.free)}
+
+
+def time_text_link(n: int) -> dict[str, Any]:
+    """ROSArduinoBridge's `e` and `m` at 57600 baud against `twin emulate --firmware
+    ros_arduino_bridge` over a pty: request to reply, ms."""
+    from .ros_arduino_bridge import RabClient, measure_latency
+
+    cmd = [sys.executable, "-m", "twin.cli", "emulate", "line", "--firmware", "ros_arduino_bridge",
+           "--set", "firmware.encoder_cpr=3436"]
+    emu = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        port = emu.stdout.readline().split()[1]
+        with RabClient.open(port) as board:
+            board.connect()
+            return measure_latency(board, n=n)
+    finally:
+        emu.terminate()
+        emu.wait(timeout=10)
+        emu.stdout.close()
+
+
 _RSS_PROBE = """
 import resource, sys, tempfile
 from pathlib import Path
@@ -249,6 +295,10 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     # the hand on the right wheel moved from 70 s to 1 s, so a short run holds it
     dist_sc = load_scenario("lissajous", [f"duration_s={batch_duration!r}", "disturbances.0.start_s=1.0"])
     batch_dist, _ = time_batch(batch_n, batch_duration, reps, scenario=dist_sc)
+    say("ROSArduinoBridge's text link at 57600 baud")
+    text = time_text_link(200 if quick else 1000)
+    say("calibrating a 30 s session")
+    cal = time_calibrate()
     say("peak memory")
     rss = peak_rss_mb(rrd=False, duration_s=duration)
     rss_rrd = peak_rss_mb(rrd=True, duration_s=duration)
@@ -275,11 +325,15 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
         "batch_robot_s_per_s": batch_n * batch_duration / statistics.median(batch),
         "batch_over_raw": statistics.median(batch_raw) / statistics.median(batch),
         "batch_disturbed_robot_s_per_s": batch_n * batch_duration / statistics.median(batch_dist),
+        "text_link_reply_median_ms": text["e_ms_median"],
+        "text_link_reply_p99_ms": text["e_ms_p99"],
+        "calibrate_s": cal["wall_s"] if cal else None,
         "details": {"raw": _stats(raw), "replay": _stats(replay), "sim": _stats(sim), "rrd": _stats(rrd),
                     "hil": hil, "batch": {**_stats(batch), "robots": batch_n, "simulated_s": batch_duration},
                     "batch_raw": _stats(batch_raw),
                     "batch_disturbed": {**_stats(batch_dist), "robots": batch_n, "simulated_s": batch_duration,
-                                        "scenario": "lissajous, the wheel block from 1 s for 1.5 s"}},
+                                        "scenario": "lissajous, the wheel block from 1 s for 1.5 s"},
+                    "text_link": text, "calibrate": cal},
         "scenario": SCENARIO,
         "quick": quick,
         "simulated_s": info["duration_s"],
@@ -294,12 +348,13 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
 #: figure -> (rule, bound): what each figure should be on this kind of machine
 TARGETS = {"sim_over_raw": ("<=", 1.3), "sim_over_replay": ("<=", 1.15), "rrd_overhead": ("<=", 0.20),
            "hil_latency_p99_ms": ("<=", 1.0), "hil_frames_lost": ("<=", 0), "batch_over_raw": (">=", 0.85),
-           "peak_rss_mb": ("<=", 150.0), "peak_rss_rrd_mb": ("<=", 300.0)}
+           "peak_rss_mb": ("<=", 150.0), "peak_rss_rrd_mb": ("<=", 300.0), "calibrate_s": ("<=", 60.0)}
 
 
 def verdicts(f: dict[str, Any]) -> dict[str, bool]:
     """Each target met or not."""
-    return {k: (f[k] <= bound if rule == "<=" else f[k] >= bound) for k, (rule, bound) in TARGETS.items()}
+    return {k: (f[k] <= bound if rule == "<=" else f[k] >= bound) for k, (rule, bound) in TARGETS.items()
+            if f.get(k) is not None}
 
 
 def format_table(f: dict[str, Any]) -> str:
@@ -311,7 +366,7 @@ def format_table(f: dict[str, Any]) -> str:
         return f"{d[k]['median']:.3f} s [{d[k]['min']:.3f}, {d[k]['max']:.3f}]"
 
     def v(*keys):
-        return "met" if all(ok[k] for k in keys) else "MISSED"
+        return "met" if all(ok.get(k, True) for k in keys) else "MISSED"
 
     rows = [
         ("figure", "measured (median [min, max])", "against its target", "verdict"),
@@ -330,6 +385,11 @@ def format_table(f: dict[str, Any]) -> str:
          f"{f['batch_over_raw']:.2f} of mujoco.batch alone (>= 0.85)", v("batch_over_raw")),
         ("batch: 64 robots, Lissajous with its block", f"{f['batch_disturbed_robot_s_per_s']:.0f} robot-s per s",
          "", ""),
+        ("text link: ROSArduinoBridge e, 57600 baud", f"median {f['text_link_reply_median_ms']:.2f} ms, "
+                                                     f"p99 {f['text_link_reply_p99_ms']:.2f} ms",
+         f"the wire alone: {d['text_link']['e_wire_ms_median']:.2f} ms", ""),
+        ("calibrate: one 30 s session", "n/a (the sysid extra is not installed)" if f["calibrate_s"] is None
+         else f"{f['calibrate_s']:.1f} s", "<= 60 s", v("calibrate_s") if f["calibrate_s"] is not None else ""),
         ("peak RSS, sim", f"{f['peak_rss_mb']:.0f} MB", "<= 150 MB", v("peak_rss_mb")),
         ("peak RSS, sim+rrd", f"{f['peak_rss_rrd_mb']:.0f} MB", "<= 300 MB", v("peak_rss_rrd_mb")),
     ]

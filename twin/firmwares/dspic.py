@@ -239,11 +239,16 @@ class DsPicFirmware:
         if not armed.any():
             return self.duty[0], self.duty[1]
         p, sp, meas = self._pid, self.setpoint_rad_s, self.measured_rad_s
+        every = armed.all()  # the usual case: no robot to hold back, no masking
         for i in (0, 1):
             u, new = pid_step(sp[i] - meas[i], self._state[i], p)
-            self._state[i] = PIDState(*(np.where(armed, a, b) for a, b in zip(new, self._state[i], strict=True)))
-            self.duty[i] = np.where(armed, u, 0.0)
-            self.saturated[i] = np.where(armed, (u >= p.u_max) | (u <= p.u_min), self.saturated[i])
+            sat = (u >= p.u_max) | (u <= p.u_min)
+            if every:
+                self._state[i], self.duty[i], self.saturated[i] = new, u, sat
+            else:
+                self._state[i] = PIDState(*(np.where(armed, a, b) for a, b in zip(new, self._state[i], strict=True)))
+                self.duty[i] = np.where(armed, u, 0.0)
+                self.saturated[i] = np.where(armed, sat, self.saturated[i])
         return self.duty[0], self.duty[1]
 
     @property
