@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ._ops import ops
 
@@ -241,6 +240,10 @@ class Spline(Trajectory):
             if c.shape != t.shape:
                 raise ValueError(f"spline needs one {name} per time, got {c.size} for {t.size}")
         self._t0, self._t1 = float(t[0]), float(t[-1])
+        # imported here: scipy.interpolate is 15 MB and 185 modules that a run without a
+        # spline (most, and every `twin sim` start-up) would pay for
+        from scipy.interpolate import CubicSpline
+
         # one spline of shape (n, 2): x and y share the knots, one call evaluates both
         self._cs = CubicSpline(t, np.column_stack([x, y]), bc_type="natural")
         self._dcs, self._ddcs = self._cs.derivative(1), self._cs.derivative(2)
