@@ -256,7 +256,8 @@ def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
     assert main(["replay", str(session), "--rrd", str(again_rrd)]) == 0
     live, again = read_rrd(live_rrd), read_rrd(again_rrd)
     for path in ("/plots/states/X2", "/plots/wheels/left/measured", "/plots/wheels/left/shadow",
-                 "/plots/divergence/position", "/world/robot/bodies/chassis", "/world/shadow/trail"):
+                 "/plots/divergence/position", "/world/robot/bodies/chassis", "/world/shadow/trail",
+                 "/world/shadow/robot/bodies/chassis"):
         assert live[path]["timelines"] == {"sim_time", "robot_time", "wall_time"}, path
         assert len(live[path]["t"]) == len(again[path]["t"]) > 100, path
     x2 = [np.array([v[0] for v in r["/plots/states/X2"]["columns"]["Scalars:scalars"]]) for r in (live, again)]
@@ -268,6 +269,13 @@ def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
     xyz = np.array(live["/world/robot/bodies/chassis"]["columns"]["Transform3D:translation"],
                    dtype=float).reshape(-1, 3)
     assert np.ptp(xyz[:, 0]) > 0.1
+    # the shadow is drawn from its own MJCF: its chassis moves as the shadow's trail does,
+    # a body of its own beside the mirror's (within a centimetre of it on this short run)
+    sxyz = np.array(live["/world/shadow/robot/bodies/chassis"]["columns"]["Transform3D:translation"],
+                    dtype=float).reshape(-1, 3)
+    assert len(sxyz) == len(xyz) and np.ptp(sxyz[:, 0]) > 0.1
+    assert np.max(np.hypot(*(sxyz[:, :2] - xyz[:, :2]).T)) < 0.01
+    assert any(p.startswith("/world/shadow/robot/visual_geometries/") for p in live)
 
 
 def test_passive_host_listens_and_sends_nothing(capsys):

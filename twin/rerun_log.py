@@ -8,6 +8,8 @@
 How it behaves:
 - The module imports Rerun; `twin.sim` does not import this module, so a run without
   a Rerun target never loads Rerun (about 0.4 s of start-up here).
+- The parts: `twin.rerun_layout` (entity paths, series, the blueprint),
+  `twin.rerun_viewers` (files, viewers and the web server), and the sink here.
 - Entity paths live in `EntityPaths` (documented in the README, "Rerun"). Time series
   are one entity per signal, grouped under `plots/` like the paper's Figures 3 and 6;
   the 3D scene is under `world/`. Every time-varying value is logged on the `sim_time`
@@ -30,308 +32,42 @@ from __future__ import annotations
 
 import math
 import os
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 import uuid
-from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
-from urllib.parse import urlsplit
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 import rerun_loader_mjcf
 
 from .errors import SinkError
 from .metrics import fill_truth_errors, path_error, reference_curve
 from .record import RunRecord
+from .rerun_layout import (  # noqa: F401 - the names callers know this module by
+    _BLUE,
+    _GREEN,
+    _GREY,
+    _ORANGE,
+    _RED,
+    APPLICATION_ID,
+    GRID_PITCH_M,
+    HIL_ONLY,
+    HOLD_SERIES,
+    PATHS,
+    SERIES,
+    SHADOW_SERIES,
+    TIMELINE,
+    EntityPaths,
+    build_blueprint,
+    entity_paths,
+    series_path,
+)
+from .rerun_viewers import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, Opened, RerunTargets, normalize_url, open_targets  # noqa: F401
 
 if TYPE_CHECKING:
     from .sim import Result
 
-APPLICATION_ID = "twin"
-TIMELINE = "sim_time"
-DEFAULT_GRPC_PORT = 9876
-DEFAULT_WEB_PORT = 9090
-#: the grid pitch of the paper's test surface (section 4, Figure 5)
-GRID_PITCH_M = 0.25
-
-
-@dataclass(frozen=True)
-class EntityPaths:
-    """Every entity path a recording uses, in one place. Units in the README."""
-
-    world: str = "world"
-    floor_grid: str = "world/floor_grid"
-    robot: str = "world/robot"  # rerun-loader-mjcf: .../visual_geometries/<body>/<geom>, .../bodies/<body>
-    reference_path: str = "world/reference/path"
-    virtual_robot: str = "world/reference/robot_b"
-    trail_true: str = "world/trail/true"
-    trail_odometry: str = "world/trail/odometry"
-    error_rho: str = "world/error/rho"
-    disturbance_markers: str = "world/disturbances"
-    position: str = "plots/pose/position"
-    heading: str = "plots/pose/heading"
-    v1: str = "plots/commands/v1"
-    omega1: str = "plots/commands/omega1"
-    hold: str = "plots/commands/steering_hold"
-    states: str = "plots/states"
-    path_error: str = "plots/path_error"
-    lyapunov: str = "plots/lyapunov"
-    wheel_left: str = "plots/wheels/left"
-    wheel_right: str = "plots/wheels/right"
-    duty: str = "plots/motors/duty"
-    voltage: str = "plots/motors/voltage"
-    current: str = "plots/motors/current"
-    events: str = "events/disturbances"
-    # HIL only: the shadow twin's prediction and its difference from the robot
-    shadow_trail: str = "world/shadow/trail"
-    divergence: str = "plots/divergence"
-    link_events: str = "events/link"
-
-
-PATHS = EntityPaths()
-#: EntityPaths fields only a HIL recording has
-HIL_ONLY = ("shadow_trail", "divergence", "link_events")
-
-# (group path attribute, leaf, log column, legend, colour): one scalar entity each
-_BLUE, _ORANGE, _GREEN, _RED, _GREY = (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (127, 127, 127)
-SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
-    ("position", "x", "x", "x (robot A)", _BLUE),
-    ("position", "x_ref", "x_ref", "x2 (virtual B)", _GREY),
-    ("position", "y", "y", "y (robot A)", _ORANGE),
-    ("position", "y_ref", "y_ref", "y2 (virtual B)", (90, 90, 90)),
-    ("heading", "theta", "theta", "theta (robot A)", _BLUE),
-    ("heading", "theta_ref", "theta_ref", "theta2 (virtual B)", _GREY),
-    ("v1", "raw", "v1_raw", "v1 before saturation", _GREY),
-    ("v1", "saturated", "v1", "v1 sent", _BLUE),
-    ("omega1", "raw", "omega1_raw", "Omega1 before hold and saturation", _GREY),
-    ("omega1", "saturated", "omega1", "Omega1 sent", _ORANGE),
-    ("states", "X1", "X1", "X1", _BLUE),
-    ("states", "X2", "X2", "X2 (lateral)", _RED),
-    ("states", "X3", "X3", "X3", _GREEN),
-    ("states", "rho", "rho", "rho", _GREY),
-    ("path_error", "", "path_error", "distance to the reference curve", _RED),
-    ("lyapunov", "V", "V", "V", _BLUE),
-    ("lyapunov", "Vdot", "Vdot", "dV/dt", _ORANGE),
-    ("wheel_left", "cmd", "wL_cmd", "left, commanded", _GREY),
-    ("wheel_left", "measured", "wL_meas", "left, measured", _BLUE),
-    ("wheel_right", "cmd", "wR_cmd", "right, commanded", _GREY),
-    ("wheel_right", "measured", "wR_meas", "right, measured", _ORANGE),
-    ("duty", "left", "duty_L", "left duty", _BLUE),
-    ("duty", "right", "duty_R", "right duty", _ORANGE),
-    ("voltage", "left", "volt_L", "left voltage", _BLUE),
-    ("voltage", "right", "volt_R", "right voltage", _ORANGE),
-    ("current", "left", "current_L", "left current", _BLUE),
-    ("current", "right", "current_R", "right current", _ORANGE),
-)
-HOLD_SERIES = ("hold", "", "held", "Omega1 held (paper's steering hold)", _RED)
-SHADOW_SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
-    ("wheel_left", "shadow", "wL_shadow", "left, shadow twin", _GREEN),
-    ("wheel_right", "shadow", "wR_shadow", "right, shadow twin", _GREEN),
-    ("divergence", "position", "div_pos", "shadow minus robot: position (m)", _RED),
-    ("divergence", "wheel_left", "div_wL", "shadow minus robot: left wheel (rad/s)", _BLUE),
-    ("divergence", "wheel_right", "div_wR", "shadow minus robot: right wheel (rad/s)", _ORANGE),
-)
-
-
-def series_path(group: str, leaf: str, paths: EntityPaths = PATHS) -> str:
-    base = getattr(paths, group)
-    return f"{base}/{leaf}" if leaf else base
-
-
-def entity_paths(paths: EntityPaths = PATHS) -> dict[str, str]:
-    """Name -> entity path for every entity of the recording (scalar series expanded)."""
-    out = {f.name: getattr(paths, f.name) for f in fields(paths)}
-    for group, leaf, col, _, _ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES):
-        out[f"series:{col}"] = series_path(group, leaf, paths)
-    return out
-
-
-# -- where the recording goes ---------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RerunTargets:
-    """Where to send a recording; any mix. All false/None means no Rerun at all."""
-
-    rrd: Path | None = None
-    spawn: bool = False
-    connect: str | None = None
-    serve: bool = False
-    bind: str = "127.0.0.1"
-    grpc_port: int = DEFAULT_GRPC_PORT
-    web_port: int = DEFAULT_WEB_PORT
-
-    @property
-    def any(self) -> bool:
-        return self.rrd is not None or self.spawn or self.connect is not None or self.serve
-
-
-def normalize_url(url: str | None) -> str:
-    """A viewer address as Rerun wants it: `rerun+http://host:port/proxy`. Accepts a
-    bare port, `host:port`, or a full URL."""
-    if not url:
-        return f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
-    if url.isdigit():
-        return f"rerun+http://127.0.0.1:{url}/proxy"
-    if "://" not in url:
-        return f"rerun+http://{url}/proxy"
-    return url
-
-
-def _host_port(url: str) -> tuple[str, int]:
-    try:
-        parts = urlsplit(url)
-        port = parts.port
-    except ValueError as e:
-        raise SinkError(f"'{url}' is not a viewer address ({e})", arg="connect") from None
-    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname or parts.path != "/proxy":
-        raise SinkError(f"'{url}' is not a viewer address; expected rerun+http://HOST:PORT/proxy", arg="connect")
-    return parts.hostname, port if port is not None else (443 if parts.scheme == "rerun+https" else 80)
-
-
-def _listening(host: str, port: int, timeout_s: float = 1.0) -> OSError | None:
-    """None if something accepts TCP connections at host:port, else the error."""
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return None
-    except OSError as e:
-        return e
-
-
-def _rerun_cli() -> list[str]:
-    """The Rerun binary that ships in rerun-sdk's `rerun_cli` package, found the way its
-    own launcher finds it. Run directly, not through `python -m rerun_cli`: that launcher
-    is a parent process, and stopping it would leave the server running."""
-    import rerun_cli
-
-    if "RERUN_CLI_PATH" in os.environ:
-        return [os.environ["RERUN_CLI_PATH"]]
-    here = Path(rerun_cli.__file__).parent
-    bundled = here / "Rerun.app" / "Contents" / "MacOS" / "Rerun"
-    exe = bundled if sys.platform == "darwin" and bundled.exists() else here / "rerun"
-    if sys.platform.startswith("win"):
-        exe = exe.with_suffix(".exe")
-    if not exe.exists():
-        raise SinkError(f"the Rerun viewer binary is missing from the rerun-sdk install (looked for {exe})")
-    return [str(exe)]
-
-
-def _start_rerun_process(args: list[str], host: str, port: int, what: str, *, detach: bool) -> subprocess.Popen:
-    """Start the Rerun binary and wait until it listens. `detach`: in a session of its own,
-    so a viewer window outlives twin and the terminal's Ctrl-C."""
-    env = dict(os.environ, RERUN_APP_ONLY="true")  # no analytics prompt in a child process
-    # stderr goes to a file, not a pipe: a long-lived server would fill a pipe nobody reads
-    # (the child keeps its own descriptor of the file once ours is closed)
-    with tempfile.TemporaryFile() as log:
-        proc = subprocess.Popen(_rerun_cli() + args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=log, env=env, start_new_session=detach)
-        deadline = time.monotonic() + 15.0
-        while time.monotonic() < deadline:
-            if _listening(host, port, 0.2) is None:
-                return proc
-            if proc.poll() is not None:
-                log.seek(0)
-                lines = [ln.strip() for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
-                last = lines[-1] if lines else f"exit code {proc.returncode}"
-                raise SinkError(f"{what}: the Rerun process exited at start: {last[-200:]}")
-            time.sleep(0.05)
-        proc.kill()
-        proc.wait()
-        raise SinkError(f"{what}: the Rerun process did not listen on {host}:{port} within 15 s")
-
-
-def _stop(proc: subprocess.Popen | None) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(timeout=3.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
-# -- the layout ------------------------------------------------------------------------
-
-
-def _history(timeline: str = TIMELINE) -> rrb.VisibleTimeRanges:
-    """Everything from the start of the run up to the time cursor: how trails build up."""
-    return rrb.VisibleTimeRanges(timeline=timeline, start=rrb.TimeRangeBoundary.infinite(),
-                                 end=rrb.TimeRangeBoundary.cursor_relative())
-
-
-def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, shadow: bool = False,
-                    timeline: str = TIMELINE, frame_xy: np.ndarray | None = None) -> rrb.Blueprint:
-    """The 3D twin on the left; the paper's panels on the right (Fig. 6 top to bottom:
-    pose against the virtual robot, v1 and Omega1, X1..X3 and rho, V and dV/dt; Fig. 3:
-    the wheels), then the motors and the event log.
-
-    `frame_xy`, shape (N, 2) in m: the floor points the 3D view opens on (the reference
-    path and the robot's start). Without it the viewer frames the scene's bounds, which
-    is the whole floor grid, with the robot a few pixels wide in its middle."""
-    eye = None
-    if frame_xy is not None and len(frame_xy):
-        xy = np.asarray(frame_xy, dtype=float)
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-        cx, cy = (lo + hi) / 2.0
-        # 0.3 m at least: a robot's length on each side, so a short path is not a close-up
-        half = max(float(np.max(hi - lo)) / 2.0, 0.3)
-        # from the -y side, 55 degrees up: the floor reads as a plan with some depth, and
-        # +x runs left to right as in the paper's figures; 3.4 half-widths away fits the
-        # path in the tall, narrow 3D panel with a margin
-        dist, up = 3.4 * half, math.radians(55.0)
-        eye = rrb.EyeControls3D(position=[cx, cy - dist * math.cos(up), dist * math.sin(up)],
-                                look_target=[cx, cy, 0.0], eye_up=[0.0, 0.0, 1.0])
-    scene = rrb.Spatial3DView(
-        origin=paths.world, name="twin (3D)",
-        overrides={paths.trail_true: _history(timeline), paths.trail_odometry: _history(timeline),
-                   paths.disturbance_markers: _history(timeline), paths.shadow_trail: _history(timeline)},
-        eye_controls=eye,
-    )
-
-    def ts(path: str, name: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(origin=path, name=name)
-
-    omega = [ts(paths.omega1, "Omega1 (rad/s), before and after saturation")]
-    if steering_hold:
-        omega.append(ts(paths.hold, "steering hold on (1)"))
-    figure6 = rrb.Vertical(
-        rrb.Horizontal(ts(paths.position, "position (m), robot A and virtual B"),
-                       ts(paths.heading, "heading (rad)")),
-        rrb.Horizontal(ts(paths.v1, "v1 (m/s), before and after saturation"), *omega),
-        rrb.Horizontal(ts(paths.states, "X1, X2, X3 (m, m, rad) and rho (m)"),
-                       ts(paths.path_error, "path error (m)")),
-        ts(paths.lyapunov, "V and dV/dt"),
-        name="Figure 6: tracking",
-    )
-    figure3 = rrb.Vertical(
-        ts(paths.wheel_left, "left wheel (rad/s), commanded and measured"),
-        ts(paths.wheel_right, "right wheel (rad/s), commanded and measured"),
-        name="Figure 3: wheels",
-    )
-    motors = rrb.Vertical(
-        ts(paths.duty, "duty (-1..1)"), ts(paths.voltage, "voltage (V)"), ts(paths.current, "current (A)"),
-        name="motors",
-    )
-    tabs = [figure6, figure3, motors]
-    if shadow:
-        tabs.append(rrb.Vertical(
-            ts(paths.divergence, "shadow twin minus robot"),
-            ts(paths.wheel_left, "left wheel: commanded, measured, shadow"),
-            ts(paths.wheel_right, "right wheel: commanded, measured, shadow"),
-            name="shadow twin",
-        ))
-    logs = [rrb.TextLogView(origin=paths.events, name="disturbances")]
-    if shadow:
-        logs.append(rrb.TextLogView(origin=paths.link_events, name="link"))
-    right = rrb.Vertical(rrb.Tabs(*tabs), rrb.Horizontal(*logs), row_shares=[5, 1])
-    return rrb.Blueprint(rrb.Horizontal(scene, right, column_shares=[2, 3]), collapse_panels=True)
 
 
 # -- the sink --------------------------------------------------------------------------
@@ -353,80 +89,24 @@ class RerunSink:
         self.flush_interval_s = flush_interval_s
         self.rrd_path: Path | None = None
         self._partial: Path | None = None
-        self._procs: list[subprocess.Popen] = []
+        self._opened: Opened | None = None
         self.serve_url: str | None = None
         self._closed = False
         self._sim: RunRecord | None = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4(), send_properties=True)
         self.rec.set_log_time_enabled(False)
         self.rec.set_log_tick_enabled(False)
-        try:
-            self.rec.set_sinks(*self._open_sinks(targets))
-        except BaseException:
-            self._teardown()
-            raise
+        sinks, self._opened = open_targets(targets)
+        self.rrd_path, self._partial, self.serve_url = self._opened.rrd_path, self._opened.partial, \
+            self._opened.serve_url
+        self.rec.set_sinks(*sinks)
         self.rec.send_recording_name(recording_name)
 
     # targets ------------------------------------------------------------------------
 
-    def _open_sinks(self, tg: RerunTargets) -> list[Any]:
-        sinks: list[Any] = []
-        urls: list[str] = []
-        if tg.rrd is not None:
-            path = Path(tg.rrd)
-            if path.suffix != ".rrd":
-                raise SinkError(f"the file name must end in .rrd, got '{path}'", arg="rrd")
-            if path.is_dir():
-                raise SinkError(f"'{path}' is a folder", arg="rrd")
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-            except OSError as e:
-                raise SinkError(f"cannot create the folder '{path.parent}': {e.strerror}", arg="rrd") from None
-            if not os.access(path.parent, os.W_OK):
-                raise SinkError(f"the folder '{path.parent}' is not writable", arg="rrd")
-            self.rrd_path = path
-            self._partial = path.with_name(path.stem + ".partial.rrd")
-            sinks.append(rr.FileSink(str(self._partial)))
-        if tg.connect is not None:
-            url = normalize_url(tg.connect)
-            host, port = _host_port(url)
-            err = _listening(host, port)
-            if err is not None:
-                reason = err.strerror or type(err).__name__
-                raise SinkError(f"no Rerun viewer is listening at {url} ({reason})", arg="connect")
-            urls.append(url)
-        if tg.spawn:
-            url = f"rerun+http://127.0.0.1:{tg.grpc_port}/proxy"
-            if _listening("127.0.0.1", tg.grpc_port, 0.2) is not None:
-                screen = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-                if sys.platform.startswith("linux") and not screen:
-                    raise SinkError(" needs a screen and neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                                    "save a recording (rrd) or watch in a browser (serve) instead", arg="spawn")
-                self._procs.append(_start_rerun_process(["--port", str(tg.grpc_port)], "127.0.0.1",
-                                                        tg.grpc_port, "--spawn", detach=True))
-            urls.append(url)
-        if tg.serve:
-            host = tg.bind
-            # a wildcard bind is reached, and shown to the user, through loopback
-            local = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-            for port, what in ((tg.grpc_port, "gRPC"), (tg.web_port, "web")):
-                if _listening(local, port, 0.2) is None:
-                    raise SinkError(f"the {what} port {port} is already in use; pick another "
-                                    f"({'grpc' if what == 'gRPC' else 'web'}_port)", arg="serve")
-            self._procs.append(_start_rerun_process(
-                ["--serve-web", "--bind", host, "--port", str(tg.grpc_port), "--web-viewer-port", str(tg.web_port)],
-                local, tg.grpc_port, "--serve", detach=False))
-            grpc = f"rerun+http://{local}:{tg.grpc_port}/proxy"
-            self.serve_url = f"http://{local}:{tg.web_port}/?url={grpc}"
-            urls.append(grpc)
-        for url in dict.fromkeys(urls):  # --spawn and --connect may name the same viewer
-            sinks.append(rr.GrpcSink(url))
-        return sinks
-
     def _teardown(self) -> None:
-        for p in self._procs:
-            _stop(p)
-        self._procs.clear()
+        if self._opened is not None:
+            self._opened.close()
 
     # the Sink protocol --------------------------------------------------------------
 
@@ -456,6 +136,16 @@ class RerunSink:
         self._body_paths = [self.mjcf.paths.body_path(m.body(b).name or f"body_{b}") for b in range(m.nbody)]
         self._xpos: list[np.ndarray] = []
         self._xquat: list[np.ndarray] = []
+        # HIL: the shadow twin drawn as the robot's own MJCF under its own prefix, beside
+        # the mirrored robot, so the two are compared in one view
+        self._shadow_paths: list[str] = []
+        self._sxpos: list[np.ndarray] = []
+        self._sxquat: list[np.ndarray] = []
+        if self._shadow and sim.shadow_data is not None:
+            smjcf = rerun_loader_mjcf.MJCFLogger(sim.shadow_model, entity_path_prefix=p.shadow_robot)
+            smjcf.log_model(recording=rec)
+            sm = sim.shadow_model
+            self._shadow_paths = [smjcf.paths.body_path(sm.body(b).name or f"body_{b}") for b in range(sm.nbody)]
         # display frames: every `decim`-th control row
         self.decim = max(1, round(sim.control_rate_hz / self.display_rate_hz))
         self._data = sim.data
@@ -482,6 +172,9 @@ class RerunSink:
             # logged pose, 0.1 mm at the paper's speeds, and free (no extra mj_kinematics)
             self._xpos.append(self._data.xpos.copy())
             self._xquat.append(self._data.xquat.copy())
+            if self._shadow_paths:
+                self._sxpos.append(sim.shadow_data.xpos.copy())
+                self._sxquat.append(sim.shadow_data.xquat.copy())
             self._frame_rows.append(k)
         if time.perf_counter() >= self._next_flush:
             self.flush(sim)
@@ -520,10 +213,16 @@ class RerunSink:
         xpos, xquat = np.array(self._xpos), np.array(self._xquat)
         self._xpos.clear()
         self._xquat.clear()
-        for b, path in enumerate(self._body_paths):
-            q = xquat[:, b]
-            rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
-                translation=xpos[:, b], quaternion=np.column_stack([q[:, 1], q[:, 2], q[:, 3], q[:, 0]])))
+        bodies = [(self._body_paths, xpos, xquat)]
+        if self._shadow_paths:
+            bodies.append((self._shadow_paths, np.array(self._sxpos), np.array(self._sxquat)))
+            self._sxpos.clear()
+            self._sxquat.clear()
+        for paths, pos, quat in bodies:
+            for b, path in enumerate(paths):
+                q = quat[:, b]
+                rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
+                    translation=pos[:, b], quaternion=np.column_stack([q[:, 1], q[:, 2], q[:, 3], q[:, 0]])))
         z = np.full(len(rows), 0.004)
         a = np.column_stack([log["x"][rows], log["y"][rows], z])
         b = np.column_stack([log["x_ref"][rows], log["y_ref"][rows], z])
@@ -618,9 +317,8 @@ class RerunSink:
     def release_viewers(self) -> None:
         """Stop any Rerun process this sink started (the --serve web viewer, a spawned
         viewer is left running: it is the user's window)."""
-        for p in self._procs:
-            if "--serve-web" in p.args:
-                _stop(p)
+        if self._opened is not None:
+            self._opened.release()
 
     def __enter__(self) -> RerunSink:
         return self
