@@ -148,3 +148,21 @@ def test_installed_package_finds_its_models_from_any_folder(tmp_path):
     run = subprocess.run([sys.executable, "-m", "twin.cli", "sim", "line", "--duration", "1", "--json"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
+
+
+def test_version_negative_values_and_summaries_that_name_their_windows(capsys):
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.startswith("twin ")
+    # a negative number is a value for the range check to refuse, not an unknown option
+    assert main(["hil", "line", "--gains", "-1,0,0"]) == 2
+    err = capsys.readouterr().err
+    assert "expected one argument" not in err and "three numbers >= 0" in err
+    assert main(["sim", "line", "--duration", "inf"]) == 2
+    assert "finite" in capsys.readouterr().err
+    assert main(["sim", "line", "--duration", "5"]) == 0
+    out = capsys.readouterr().out
+    # a 5 s run has no "last 20 s"; a straight line tracked exactly reads 0, not 2.6e-13 mm
+    assert "mean of the whole 5 s run" in out and "e-1" not in out and "lateral error |X2|, final" in out
+    assert main(["sim", "lissajous", "--duration", "74"]) == 0
+    out = capsys.readouterr().out
+    assert "(before the wheel_block at 70 s)" in out and "back under 5 cm" in out and "after it ended" in out

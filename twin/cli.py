@@ -55,7 +55,7 @@ def scenario_raw(source: str, overrides: Sequence[str], *, duration: float | Non
     items = list(overrides)
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):
-            raise ScenarioError(f"--duration must be > 0 s, got {duration:g}")
+            raise ScenarioError(f"--duration must be a finite number of seconds > 0, got {duration:g}")
         items.append(f"duration_s={duration!r}")
     return resolve_raw(source, items)
 
@@ -104,28 +104,42 @@ def _serve_until_interrupted(url: str, sink) -> None:
         sink.release_viewers()
 
 
-def _fmt(v: Any, unit: str = "") -> str:
+def _fmt(v: Any, unit: str = "", *, zero: float = 0.0) -> str:
+    """A figure for a summary: 4 significant digits; below `zero` (what the measurement
+    cannot tell from nothing) it reads 0."""
     if v is None:
         return "never"
     if isinstance(v, float):
-        return f"{v:.4g}{unit}"
+        return f"0{unit}" if abs(v) < zero else f"{v:.4g}{unit}"
     return f"{v}{unit}"
 
 
+def _mm(v: float | None) -> str:
+    # a micrometre: far below an encoder count at the wheel (25 um of travel here)
+    return _fmt(None if v is None else v * 1e3, " mm", zero=1e-3)
+
+
 def _summary(m: dict[str, Any]) -> str:
+    """The metrics as lines that say what they measure: each names its threshold and its
+    window (the last 20 s is the run's last 20 s, or the whole run when shorter)."""
+    dur = m["duration_s"]
+    window = "last 20 s" if dur > 20.0 + 1e-9 else f"whole {dur:g} s run"
+    dist = m["disturbances"]
+    before = f" (before the {dist[0]['kind']} at {dist[0]['start_s']:g} s)" if dist else ""
     rows = [
         ("scenario", m["scenario"]),
-        ("duration", _fmt(m["duration_s"], " s")),
-        ("lateral error |X2|, final", _fmt(m["lateral_error_final_m"] * 1e3, " mm")),
-        ("lateral error |X2|, mean of last 20 s", _fmt(m["lateral_error_mean_last_20s_m"] * 1e3, " mm")),
-        ("path error, mean of last 20 s", _fmt(m["path_error_mean_last_20s_m"] * 1e3, " mm")),
+        ("duration", _fmt(dur, " s")),
+        ("lateral error |X2|, final", _mm(m["lateral_error_final_m"])),
+        (f"lateral error |X2|, mean of the {window}", _mm(m["lateral_error_mean_last_20s_m"])),
+        (f"path error, mean of the {window}", _mm(m["path_error_mean_last_20s_m"])),
     ]
     for thr, when in m["converged_at_s"].items():
-        rows.append((f"on the path within {float(thr) * 100:g} cm from", _fmt(when, " s")))
-    for d in m["disturbances"]:
-        rows.append((f"{d['kind']} at {d['start_s']:g} s: peak path error",
-                     _fmt(None if d["peak_path_error_m"] is None else d["peak_path_error_m"] * 1e3, " mm")))
-        rows.append((f"{d['kind']} at {d['start_s']:g} s: recovered after", _fmt(d["recovered_after_s"], " s")))
+        rows.append((f"on the path: within {float(thr) * 100:g} cm from", _fmt(when, " s") + before))
+    for d in dist:
+        at = f"{d['kind']} at {d['start_s']:g} s"
+        rows.append((f"{at}: peak path error", _mm(d["peak_path_error_m"])))
+        rec = d["recovered_after_s"]
+        rows.append((f"{at}: back under 5 cm", "never" if rec is None else f"{_fmt(rec, ' s')} after it ended"))
     rows += [
         ("max wheel speed", _fmt(m["max_wheel_speed_rad_s"], " rad/s")),
         ("saturated", _fmt(100 * m["saturated_fraction"], " %")),
@@ -448,12 +462,41 @@ def add_output_args(s: argparse.ArgumentParser) -> None:
                    help="3D poses per second of sim time (default 50; time series keep the control rate)")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("diffbot-twin")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _negative_values(argv: Sequence[str]) -> list[str]:
+    """`--gains -1,0,0` as `--gains=-1,0,0`: argparse reads a value that starts with '-'
+    as an option unless it is one plain number, so the range check never got to speak."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        out.append(a)
+        if a.startswith("--") and "=" not in a:
+            nxt = next(it, None)
+            if nxt is None:
+                break
+            if len(nxt) > 1 and nxt[0] == "-" and (nxt[1].isdigit() or nxt[1] == "."):
+                out[-1] = f"{a}={nxt}"
+            else:
+                out.append(nxt)
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="twin", description="Digital twin of a two-wheeled robot under a Lyapunov tracking law.")
+    p.add_argument("--version", action="version", version=f"twin {_version()}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     s = sub.add_parser("sim", help="run one scenario headless and print its metrics")
     s.add_argument("scenario", nargs="?", default="hypotrochoid",
-                   help="a built-in scenario (lissajous, hypotrochoid, circle, figure_eight, line) or a .toml file")
+                   help="a built-in scenario (lissajous, hypotrochoid, circle, figure_eight, line, shove) or a .toml "
+                        "file; default: hypotrochoid")
     s.add_argument("--duration", type=float, metavar="S", help="simulated time in s (overrides the scenario)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. controller.K1=0.2 (repeatable)")
@@ -526,7 +569,7 @@ def _on_sigterm(signum, frame):
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(_negative_values(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:  # a usage error (its one line is printed) or --help
         return e.code if isinstance(e.code, int) else 2
     previous = None
