@@ -29,6 +29,7 @@ import math
 from dataclasses import replace
 
 from twin.errors import TwinError
+from twin.firmwares.base import LastCountsDriver
 from twin.firmwares.dspic import DsPicConfig
 
 ENABLE = 1 << 0
@@ -127,18 +128,6 @@ def _i32(n: int) -> int:
     return ((int(n) + 2**31) % 2**32) - 2**31
 
 
-class _Driver:
-    """The host in the same process: the counts the last tick sampled, rad/s setpoints
-    through `fw_command` (the function the COMMAND handler calls)."""
-
-    def __init__(self, fw: CFirmware) -> None:
-        self.fw = fw
-        self.send = fw.command
-
-    def counts(self, plant) -> tuple[int, int]:
-        c = self.fw.counts
-        return c[0], c[1]
-
 
 class CFirmware:
     """The C core as a `twin.firmwares.dspic.DsPicFirmware`, plus the wire (`receive`, `transmit`).
@@ -182,8 +171,8 @@ class CFirmware:
         c = self.config
         return {"kp": c.kp, "ki": c.ki, "kd": c.kd}
 
-    def host_driver(self) -> _Driver:
-        return _Driver(self)
+    def host_driver(self) -> LastCountsDriver:
+        return LastCountsDriver(self)
 
     def reset(self) -> None:
         self._lib.fw_reset(self._st)

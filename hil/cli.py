@@ -333,14 +333,13 @@ def cmd_hil(args: argparse.Namespace) -> int:
                            meta={"scenario": raw, "excite": {"duration_s": scenario.duration_s,
                                                              "in_place": args.in_place} if args.excite else None})
         host = Host(scenario, opts, sinks=[o.sink] if o.sink else [], setpoints=setpoints)
-        t0 = time.perf_counter()
-        result = host.run()
-        link = result.metrics["link"]
     except BaseException:
         o.abort()
         _stop_emulator(emu)
         raise
-    report = _stop_emulator(emu)
+    t0 = time.perf_counter()
+    result, report = _run_host(host, o, emu)
+    link = result.metrics["link"]
     if report is not None:
         link["emulator"] = report
     lines = [
@@ -352,6 +351,19 @@ def cmd_hil(args: argparse.Namespace) -> int:
     ]
     finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
     return 0
+
+
+def _run_host(host, o, emu) -> tuple:
+    """Run a host of either dialect; on any failure the outputs are aborted (a recording
+    keeps its partial name) and the emulator this command started is stopped. Returns
+    the result and the emulator's report."""
+    try:
+        result = host.run()
+    except BaseException:
+        o.abort()
+        _stop_emulator(emu)
+        raise
+    return result, _stop_emulator(emu)
 
 
 def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
@@ -381,14 +393,13 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
                               record=Path(args.record) if args.record else None, shadow=not args.no_shadow,
                               timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0), meta={"scenario": raw})
         host = RabHost(scenario, opts, sinks=[o.sink] if o.sink else [])
-        t0 = time.perf_counter()
-        result = host.run()
-        link = result.metrics["link"]
     except BaseException:
         o.abort()
         _stop_emulator(emu)
         raise
-    _stop_emulator(emu)
+    t0 = time.perf_counter()
+    result, _ = _run_host(host, o, emu)
+    link = result.metrics["link"]
     lines = [f"link: ROSArduinoBridge at {link['baud']} baud, {link['transactions']} transactions, reply median "
              f"{_ms(link['reply_ms_median'])}, p99 {_ms(link['reply_ms_p99'])}; control rate "
              f"{link['control_rate_hz'] or 0:.1f} Hz of {link['control_rate_hz_asked']:.1f} asked, "

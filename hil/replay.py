@@ -93,10 +93,7 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
             break
         if out is not None:
             core.publish(sinks)
-    result = core.result(wall_time_s=last_t)
-    for s in sinks:
-        s.on_finish(core.record, result)
-    return core, result, truncated
+    return _finish(core, sinks, last_t, truncated)
 
 
 def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) -> tuple[HostCore, object, bool]:
@@ -140,6 +137,10 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) 
             break
         if out is not None:
             core.publish(sinks)
+    return _finish(core, sinks, last_t, truncated)
+
+
+def _finish(core: HostCore, sinks, last_t: float, truncated: bool) -> tuple[HostCore, object, bool]:
     result = core.result(wall_time_s=last_t)
     for s in sinks:
         s.on_finish(core.record, result)

@@ -36,6 +36,8 @@ import numpy as np
 from controllers.pid import PIDParams, PIDState, pid_step
 from controllers.pid import pid_step_float as _pid_float
 
+from .base import LastCountsDriver
+
 
 @dataclass(frozen=True)
 class DsPicConfig:
@@ -74,18 +76,6 @@ class DsPicConfig:
     def pid(self) -> PIDParams:
         return PIDParams(kp=self.kp, ki=self.ki, kd=self.kd, dt_s=1.0 / self.rate_hz)
 
-
-class _Driver:
-    """The host in the same process: it reads the counts the last tick sampled (what a
-    TELEMETRY frame carries) and sends rad/s setpoints, as COMMAND does."""
-
-    def __init__(self, fw: DsPicFirmware) -> None:
-        self.fw = fw
-        self.send = fw.command
-
-    def counts(self, plant: Any) -> tuple[Any, Any]:
-        c = self.fw.counts
-        return c[0], c[1]
 
 
 class DsPicFirmware:
@@ -128,8 +118,8 @@ class DsPicFirmware:
         c = self.config
         return {"kp": c.kp, "ki": c.ki, "kd": c.kd}
 
-    def host_driver(self) -> _Driver:
-        return _Driver(self)
+    def host_driver(self) -> LastCountsDriver:
+        return LastCountsDriver(self)
 
     def set_gains(self, kp: float, ki: float, kd: float) -> None:
         """New PID gains from the host; the integrators carry over (bumpless enough at

@@ -48,6 +48,8 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
+from .base import LastCountsDriver
+
 CR = 13
 
 
@@ -314,8 +316,8 @@ class RosArduinoBridge:
     def gains(self) -> dict[str, float]:
         return {"kp": self.kp, "kd": self.kd, "ki": self.ki, "ko": self.ko}
 
-    def host_driver(self) -> _Driver:
-        return _Driver(self)
+    def host_driver(self) -> LastCountsDriver:
+        return LastCountsDriver(self)
 
     @property
     def supply_voltage_v(self) -> float:
@@ -506,19 +508,6 @@ class RosArduinoBridge:
         return self._boot_s + self.last_motor_command_ms / 1e3
 
 
-class _Driver:
-    """The host in the same process, as diffdrive_arduino (with the fraction carried):
-    `e` reads the counters (their value at the last loop pass, at most `period_s` old),
-    `m` takes the wheel speeds in ticks per frame."""
-
-    def __init__(self, fw: Any) -> None:
-        self.fw = fw
-        self.send = fw.command
-
-    def counts(self, plant: Any) -> tuple[Any, Any]:
-        c = self.fw.counts
-        return c[0], c[1]
-
 
 class SpeedToTicks:
     """Wheel speeds (rad/s) to `m`'s ticks per PID frame, for one control period at a time.
@@ -664,8 +653,8 @@ class RosArduinoBridgeN:
         b = self._b
         return {"kp": b.kp, "kd": b.kd, "ki": b.ki, "ko": b.ko}
 
-    def host_driver(self) -> _Driver:
-        return _Driver(self)
+    def host_driver(self) -> LastCountsDriver:
+        return LastCountsDriver(self)
 
     def tick(self, counts_left: np.ndarray, counts_right: np.ndarray, *, now_s: float) -> tuple[Any, Any]:
         b = self._b
