@@ -22,10 +22,12 @@ a host may close and reopen it freely. With a path (one end of a `socat` pair), 
 device is opened raw; if it goes away the emulator keeps its physical state (the
 watchdog brakes the wheels), and reopens the same path when it comes back.
 
-Faults for testing, applied to outgoing TELEMETRY: `drop` and `corrupt` (fractions,
-seeded), `latency_ms`; `silent_at_s` stops all output that long after the robot was first
-armed (the run's own clock, like the scenario's disturbances); `close_at_s`
-closes the port and ends the run. What was injected is counted in `injected`.
+Faults for testing act on the port's byte stream, behind it (`hil.faults.FaultyPort`,
+in the manner of pyserial's spy:// handler): drop and corrupt (fractions of frames,
+each way, seeded), latency and jitter, and silence, close and garbage some seconds after
+the robot was first armed (the run's own clock, like the scenario's disturbances). The
+emulator's framing and firmware never see them; what was injected is counted in
+`injected`, frame by frame.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import signal
 import sys
 import time
 import tty
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -51,12 +53,13 @@ from twin.plant import Plant
 from twin.scenario import Scenario
 
 from . import protocol as P
+from .faults import Faults, FaultyPort, Injected, PortClosed, PortGone
+
+__all__ = ["Emulator", "EmulatorOptions", "Injected", "PortClosed", "PortGone", "RawPort", "wire_status"]
 
 FIRMWARE_VERSION = (0, 4, 0)
 
 
-class PortGone(Exception):
-    pass
 
 
 class RawPort:
@@ -145,30 +148,11 @@ class EmulatorOptions:
 
 
 @dataclass
-class Injected:
-    """What the fault options did, by sequence number, so a test can hold the host's
-    counts to them frame for frame. `out` is robot to host, `in` host to robot."""
-
-    telemetry_sent: int = 0
-    frames_sent: int = 0
-    dropped: int = 0
-    corrupted: int = 0
-    overruns: int = 0
-    dropped_out_seqs: list[int] = field(default_factory=list)
-    corrupted_out_seqs: list[int] = field(default_factory=list)
-    frames_in: int = 0
-    dropped_in: int = 0
-    corrupted_in: int = 0
-    garbage_bytes: int = 0
-
-
-@dataclass
 class _Counters:
     crc_failures: int = 0
     overruns: int = 0
     stale: int = 0
     rejected: bool = False
-    injected: Injected = field(default_factory=Injected)
 
 
 class Emulator:
@@ -196,18 +180,20 @@ class Emulator:
         self.telemetry_rate_hz = tel_rate
         self.ticks_per_telemetry = every
         self.wheel_limit = num["wheel_speed_max_rad_s"]
-        self.port = port if port is not None else RawPort()
+        self.rng = np.random.default_rng(opt.seed)
+        # the faults act on the byte stream, behind the port: the emulator's framing and
+        # firmware never see them (hil.faults)
+        faults = Faults(drop=opt.drop, corrupt=opt.corrupt, latency_ms=opt.latency_ms, jitter_ms=opt.jitter_ms,
+                        silent_at_s=opt.silent_at_s, close_at_s=opt.close_at_s, garbage_at_s=opt.garbage_at_s)
+        self.port = FaultyPort(port if port is not None else RawPort(), faults, rng=self.rng,
+                               clock=self._armed_for_s, label=_seq_of)
         self.decoder = P.Decoder()
         self.seq = P.SeqCounter()
         self.rx_seq = P.SeqCounter()  # the host's frames: gaps are frames lost on the way in
-        self.rng = np.random.default_rng(opt.seed)
         self.counters = _Counters()
         self.streaming = False
         self.last_cmd_seq: int | None = None
         self.armed_at_s: float | None = None
-        self._delayed: list[tuple[float, bytes]] = []
-        self._in_buf = bytearray()
-        self._last_release = 0.0
         self._was_armed = False
         self._stop = False
         self.t = 0.0
@@ -219,6 +205,16 @@ class Emulator:
     def stop(self, *_args) -> None:
         self._stop = True
 
+    @property
+    def injected(self) -> Injected:
+        """What the port's faults did (hil.faults), with the TELEMETRY frames this made."""
+        return self.port.injected
+
+    def _armed_for_s(self) -> float | None:
+        """Seconds since the first arming, on the robot's clock, or None before: the
+        faults' clock (faults are for runs)."""
+        return None if self.armed_at_s is None else self.t - self.armed_at_s
+
     def run(self) -> Injected:
         opt = self.options
         dt = self.firmware.config.period_s
@@ -229,9 +225,9 @@ class Emulator:
             t = self.t = k * dt
             if opt.duration_s is not None and t >= opt.duration_s:
                 break
-            if self._past(opt.close_at_s, t):
-                break
             self._service_port(t)
+            if self._stop:
+                break
             self.plant.tick(t)
             self._log_transitions(t)
             if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
@@ -252,7 +248,7 @@ class Emulator:
         # the motors stop before the port closes, as a firmware's shutdown would
         self.firmware.command(0.0, 0.0, now_s=self.t, enable=False)
         self.port.close()
-        return self.counters.injected
+        return self.port.injected
 
     def _log_transitions(self, t: float) -> None:
         """One stderr line when the motors arm or stop, and why: a robot's serial console."""
@@ -279,13 +275,11 @@ class Emulator:
             return
         try:
             data = self.port.read()
-        except PortGone:
-            self._lost(t)
+        except PortGone as e:
+            self._lost(t, final=isinstance(e, PortClosed))
             return
         if not data:
             return
-        if self.options.drop or self.options.corrupt:
-            data = self._fault_incoming(data)
         st = self.decoder.stats
         # every frame refused, for any reason the protocol document lists (docs/protocol.md)
         before = st.crc_failures + st.cobs_errors + st.bad_length + st.oversize + st.version_mismatch + st.unknown_type
@@ -294,30 +288,10 @@ class Emulator:
         self.counters.crc_failures += (st.crc_failures + st.cobs_errors + st.bad_length + st.oversize
                                        + st.version_mismatch + st.unknown_type - before)
 
-    def _fault_incoming(self, data: bytes) -> bytes:
-        """The line from the host drops or garbles whole frames, as it does outgoing ones."""
-        self._in_buf += data
-        runs = self._in_buf.split(b"\x00")
-        self._in_buf = bytearray(runs.pop())  # the unfinished tail
-        out = bytearray()
-        inj, opt = self.counters.injected, self.options
-        for run in runs:
-            if not run:
-                continue
-            inj.frames_in += 1
-            if self.rng.random() < opt.drop:
-                inj.dropped_in += 1
-                continue
-            if self.rng.random() < opt.corrupt:
-                inj.corrupted_in += 1
-                run = _flip_nonzero(bytearray(run), self.rng)
-            out += b"\x00" + run + b"\x00"
-        return bytes(out)
-
-    def _lost(self, t: float) -> None:
+    def _lost(self, t: float, *, final: bool = False) -> None:
         self.port_gone_at = t
-        if self.port.device_path is None:
-            self._stop = True  # our own pty cannot vanish; a failure here is final
+        if final or self.port.device_path is None:
+            self._stop = True  # our own pty cannot vanish, nor comes back a closed port
 
     def _handle(self, frame: P.Frame, t: float) -> None:
         self.rx_seq.saw(frame.seq)
@@ -361,51 +335,30 @@ class Emulator:
 
     # output --------------------------------------------------------------------------
 
-    def _silent(self) -> bool:
-        return self._past(self.options.silent_at_s, self.t)
-
-    def _past(self, after_arm_s: float | None, t: float) -> bool:
-        """Is t past a fault time given in seconds after the first arming? Faults are
-        for runs: a robot nobody has armed yet has none, however slowly the host starts."""
-        return after_arm_s is not None and self.armed_at_s is not None and t >= self.armed_at_s + after_arm_s
-
-    def _garbage(self) -> bool:
-        return self._past(self.options.garbage_at_s, self.t)
-
     def _send(self, message: P.Message) -> None:
-        if self._silent() or self.port_gone_at is not None:
+        if self.port_gone_at is not None:
             return
         self._out(P.encode(message, self.seq.take()))
 
     def _out(self, wire: bytes) -> None:
-        """Every frame out: garbage mode, then latency and jitter (order kept), then the port."""
-        if self._garbage():
-            junk = self.rng.integers(0, 256, len(wire), dtype=np.uint8).tobytes()
-            self.counters.injected.garbage_bytes += len(junk)
-            self._write(junk)
-            return
-        self.counters.injected.frames_sent += 1
-        opt = self.options
-        if opt.latency_ms > 0 or opt.jitter_ms > 0:
-            delay = (opt.latency_ms + opt.jitter_ms * self.rng.random()) * 1e-3
-            # a serial line delays, it does not reorder: never release before the last one
-            release = max(self._last_release, time.perf_counter() + delay)
-            self._last_release = release
-            self._delayed.append((release, wire))
-            return
+        """Every frame out, to the port (whose faults act on it there)."""
         self._write(wire)
 
     def _write(self, wire: bytes) -> None:
         try:
-            if not self.port.write(wire):
-                self.counters.overruns += 1
-                self.counters.injected.overruns += 1
+            ok = self.port.write(wire)
         except PortGone:
             self._lost(self.t)
+            return
+        if not ok:
+            self._overrun(1)
+
+    def _overrun(self, n: int) -> None:
+        """n frames the port's full buffer refused (nobody reading): TELEMETRY's overruns."""
+        self.counters.overruns += n
+        self.port.injected.overruns += n
 
     def _send_telemetry(self, t: float) -> None:
-        if self._silent():
-            return
         fw, c = self.firmware, self.counters
         status = wire_status(fw) | (P.STATUS_COMMAND_REJECTED if c.rejected else 0)
         c.rejected = False
@@ -415,27 +368,18 @@ class Emulator:
             last_command_seq=self.last_cmd_seq or 0, status=status, crc_failures=c.crc_failures & 0xFFFF,
             overruns=c.overruns & 0xFFFF, stale_commands=c.stale & 0xFFFF,
         )
-        seq = self.seq.take()
-        wire = P.encode(msg, seq)
-        inj = c.injected
-        inj.telemetry_sent += 1
-        opt = self.options
-        if opt.drop and self.rng.random() < opt.drop:
-            inj.dropped += 1
-            inj.dropped_out_seqs.append(seq)
-            return
-        if opt.corrupt and self.rng.random() < opt.corrupt:
-            inj.corrupted += 1
-            inj.corrupted_out_seqs.append(seq)
-            wire = b"\x00" + _flip_nonzero(bytearray(wire[1:-1]), self.rng) + b"\x00"
-        self._out(wire)
+        self.port.injected.telemetry_sent += 1
+        self._out(P.encode(msg, self.seq.take()))
 
     def _flush_delayed(self) -> None:
-        if not self._delayed:
-            return
-        now = time.perf_counter()
-        while self._delayed and self._delayed[0][0] <= now:
-            self._write(self._delayed.pop(0)[1])
+        if self.port.waiting:
+            try:
+                lost = self.port.poll()
+            except PortGone:
+                self._lost(self.t)
+                return
+            if lost:
+                self._overrun(lost)
 
 
 def wire_status(fw) -> int:
@@ -444,16 +388,14 @@ def wire_status(fw) -> int:
             | (P.STATUS_SAT_LEFT if fw.saturated[0] else 0) | (P.STATUS_SAT_RIGHT if fw.saturated[1] else 0))
 
 
-def _flip_nonzero(b: bytearray, rng) -> bytes:
-    """Flip one bit of one byte, never making a 0x00: a garbled frame stays one frame,
-    so the receiver's count of rejected frames can be held to the count injected."""
-    i = int(rng.integers(0, len(b)))
-    for bit in rng.permutation(8):
-        v = b[i] ^ (1 << int(bit))
-        if v:
-            b[i] = v
-            break
-    return bytes(b)
+def _seq_of(wire: bytes) -> int | None:
+    """The sequence number of an encoded frame: how a fault names the frame it dropped."""
+    from cobs import cobs
+
+    try:
+        return P.HEADER.unpack_from(cobs.decode(wire.strip(b"\x00")))[2]
+    except (cobs.DecodeError, ValueError, IndexError):
+        return None
 
 
 def _i32(n: int) -> int:

@@ -33,7 +33,7 @@ from twin.scenario import Scenario
 
 from . import protocol as P
 from .cfirmware import CFirmware, load_library
-from .emulator import Emulator, EmulatorOptions, PortGone, RawPort, _flip_nonzero
+from .emulator import Emulator, EmulatorOptions, PortClosed, PortGone, RawPort
 
 
 class _BoardFirmware(CFirmware):
@@ -76,14 +76,12 @@ class SilEmulator(Emulator):
                 self.decoder = P.Decoder()
             return
         try:
-            data = self.port.read()
-        except PortGone:
-            self._lost(t)
+            data = self.port.read()  # the port's faults have acted on it already
+        except PortGone as e:
+            self._lost(t, final=isinstance(e, PortClosed))
             return
         if not data:
             return
-        if self.options.drop or self.options.corrupt:
-            data = self._fault_incoming(data)
         for frame in self.decoder.feed(data):
             self.rx_seq.saw(frame.seq)
         fw = self.firmware
@@ -99,36 +97,18 @@ class SilEmulator(Emulator):
     # output: the C core's frames to the port ---------------------------------------------
 
     def _relay(self, data: bytes) -> None:
+        """The C core's frames to the port, where the faults act; its TELEMETRY counted as
+        the Python emulator counts its own."""
         if not data or self.port_gone_at is not None:
             return
         for run in data.split(b"\x00"):
             if not run:
                 continue
-            if self._silent():
-                continue
-            wire = b"\x00" + run + b"\x00"
-            body = cobs.decode(run)
-            if body[1] == P.Telemetry.TYPE:
-                self._relay_telemetry(wire, int.from_bytes(body[2:4], "little"))
-            else:
-                self._out(wire)
+            if cobs.decode(run)[1] == P.Telemetry.TYPE:
+                self.injected.telemetry_sent += 1
+            self._out(b"\x00" + run + b"\x00")
 
-    def _relay_telemetry(self, wire: bytes, seq: int) -> None:
-        inj, opt = self.counters.injected, self.options
-        inj.telemetry_sent += 1
-        if opt.drop and self.rng.random() < opt.drop:
-            inj.dropped += 1
-            inj.dropped_out_seqs.append(seq)
-            return
-        if opt.corrupt and self.rng.random() < opt.corrupt:
-            inj.corrupted += 1
-            inj.corrupted_out_seqs.append(seq)
-            wire = b"\x00" + _flip_nonzero(bytearray(wire[1:-1]), self.rng) + b"\x00"
-        self._out(wire)
-
-    def _write(self, wire: bytes) -> None:
-        before = self.counters.overruns
-        super()._write(wire)
-        if self.counters.overruns != before:
-            self.firmware.overrun(self.counters.overruns - before)  # the core reports it, as a robot would
+    def _overrun(self, n: int) -> None:
+        super()._overrun(n)
+        self.firmware.overrun(n)  # the core reports it in its TELEMETRY, as a robot would
 
