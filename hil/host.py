@@ -69,6 +69,8 @@ class HilExtra(NamedTuple):
     div_pos: float
     div_wL: float
     div_wR: float
+    div_cL: float  # shadow minus robot, encoder counts: what quantisation cannot hide
+    div_cR: float
 
 
 HIL_EXTRA = HilExtra._fields
@@ -230,6 +232,11 @@ class HostCore:
             self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad,
                                             counts=(smp.counts_left, smp.counts_right))
             self._last = smp
+            # the robot's counters need not start at 0 (nor the shadow's): compare travel
+            self._count0 = (0.0, 0.0)
+            if self.shadow is not None:
+                c = self.shadow.firmware.counts
+                self._count0 = (float(count_delta(c[0], smp.counts_left)), float(count_delta(c[1], smp.counts_right)))
         t = smp.time_s - self.t0_s
         if t > self.duration_s + 0.5 / self.control_rate_hz or run.rows >= len(run.table):
             return self.FINISHED
@@ -253,9 +260,12 @@ class HostCore:
             wl, wr = self.setpoints(t)
             rec = rec._replace(wL_cmd=wl, wR_cmd=wr)
         self._mirror(rec.x, rec.y, rec.theta, smp.counts_left * k, smp.counts_right * k)
-        sx, sy, sth, swl, swr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd)
+        sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd)
+        dcl = count_delta(scl, smp.counts_left) if scl is not None else math.nan
+        dcr = count_delta(scr, smp.counts_right) if scr is not None else math.nan
         extra = HilExtra(smp.time_s, self.wall_t0 + host_time_s, float(smp.status),
-                         sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - wl_m, swr - wr_m)
+                         sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - wl_m, swr - wr_m,
+                         float(dcl) - self._count0[0], float(dcr) - self._count0[1])
         run.append((*rec, *extra))
         return rec.wL_cmd, rec.wR_cmd
 
@@ -267,13 +277,13 @@ class HostCore:
         qp[self._ql], qp[self._qr] = ql, qr
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _advance_shadow(self, t: float, wl: float, wr: float) -> tuple[float, float, float, float, float]:
+    def _advance_shadow(self, t: float, wl: float, wr: float) -> tuple:
         """Step the shadow to the robot's sample at t, then give it the new setpoints as
         the robot gets them: its tick at t ran with the old ones (the TELEMETRY of t goes
         out after that tick), and a COMMAND answering it takes effect from the next."""
         sh = self.shadow
         if sh is None:
-            return (math.nan,) * 5
+            return (*(math.nan,) * 5, None, None)
         dt = sh.firmware_period_s
         while self._shadow_ticks * dt < t - 1e-9:
             sh.tick()
@@ -284,8 +294,9 @@ class HostCore:
             self._shadow_ticks += 1
         fw = sh.firmware
         swl, swr = fw.measured_rad_s  # from that tick's sample, as the TELEMETRY's
+        scl, scr = fw.counts
         fw.command(wl, wr, now_s=t)
-        return sx, sy, sth, swl, swr
+        return sx, sy, sth, swl, swr, scl, scr
 
     def result(self, *, wall_time_s: float) -> Result:
         run = self.record
@@ -297,6 +308,12 @@ class HostCore:
                 "position_divergence_max_m": float(np.nanmax(self.log["div_pos"][:n])),
                 "wheel_speed_divergence_rms_rad_s": float(np.sqrt(np.nanmean(
                     np.concatenate([self.log["div_wL"][:n], self.log["div_wR"][:n]]) ** 2))),
+                # at 6400 counts/rev and 200 Hz a count is 0.2 rad/s of speed, so the speed
+                # figure is mostly quantisation; the angle in counts is not
+                "encoder_divergence_rms_counts": float(np.sqrt(np.nanmean(
+                    np.concatenate([self.log["div_cL"][:n], self.log["div_cR"][:n]]) ** 2))),
+                "encoder_divergence_max_counts": float(np.nanmax(np.abs(
+                    np.concatenate([self.log["div_cL"][:n], self.log["div_cR"][:n]])))),
             }
         return Result(self.scenario, self.log, metrics, wall_time_s)
 

@@ -66,7 +66,6 @@ class RabHostOptions:
     shadow: bool = True
     timeout_s: float = 1.0  # diffdrive_arduino's
     boot_timeout_s: float = 5.0
-    carry: bool = True
     meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -111,7 +110,7 @@ class RabHost:
             self.client.reset_encoders()
             for s in self.sinks:
                 s.on_start(core.record)
-            self._loop(core, SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=opt.carry))
+            self._loop(core, SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=fw.host_carry))
             result = core.result(wall_time_s=time.perf_counter() - self._perf0)
             result.metrics["link"] = self._link_summary()
             for s in self.sinks:

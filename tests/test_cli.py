@@ -69,7 +69,7 @@ BAD = [
     (["sim", "line", "--set", "timing.control_rate_hz=300"], "whole number of firmware periods"),
     (["sim", "line", "--set", "nonsense"], "--set needs key=value"),
     (["sim", "line", "--set", 'model="nowhere/robot.xml"'], "model file not found"),
-    (["sim", "line", "--duration", "-1"], "--duration must be > 0"),
+    (["sim", "line", "--duration", "-1"], "--duration must be a finite number of seconds > 0"),
     (["sim", "shove", "--set", "disturbances.0.force_n=[1e12, 0.0]"], "simulation diverged at t = 3.005 s"),
 ]
 

@@ -117,6 +117,10 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     link = metrics["link"]
     assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["control_rate_hz"] == 100
     assert metrics["shadow"]["position_divergence_max_m"] < 0.01
+    # the shadow's encoder angles against the robot's, in counts: measured max 1 count
+    # (0.27 RMS) with the twin's own parameters; 5 counts leaves room for a loaded machine
+    # delaying a COMMAND by a tick or two
+    assert metrics["shadow"]["encoder_divergence_max_counts"] <= 5
     # the replay gives the live run's numbers
     assert main(["replay", str(tmp_path / "s.twinsession"), "--json", "--out", str(tmp_path / "replay")]) == 0
     replayed = json.loads(_last_json(capsys))

@@ -79,7 +79,7 @@ class RosArduinoBridgeConfig:
         "auto_stop_interval_ms": "positive_int", "baud": "positive_int", "kp": "nonneg_int", "kd": "nonneg_int",
         "ki": "nonneg_int", "ko": "positive_int", "battery_voltage_v": "positive", "driver_drop_v": "nonneg",
         "pwm_full_scale": "positive_int", "period_s": "positive", "use_base": "bool", "raw_pwm_command": "bool",
-        "int_bits": "positive_int", "arg_buffer_bytes": "positive_int"}
+        "int_bits": "positive_int", "arg_buffer_bytes": "positive_int", "host_carry": "bool"}
     encoder_cpr: int  # the model's numeric unless set: no second default here
     battery_voltage_v: float  # the model's supply_voltage_v unless set
     pid_rate_hz: int = 30
@@ -98,6 +98,9 @@ class RosArduinoBridgeConfig:
     raw_pwm_command: bool = True
     int_bits: int = 16
     arg_buffer_bytes: int = 16  # char argv1[16], argv2[16]
+    #: the host's rad/s to ticks per frame: the fraction carried to the next period (this
+    #: twin's hosts), or truncated toward zero as diffdrive_arduino does (false)
+    host_carry: bool = True
 
     def __post_init__(self) -> None:
         if np.any(np.asarray(self.encoder_cpr) <= 0):
@@ -694,7 +697,8 @@ def _col(g: Any) -> Any:
 
 
 def _make(config: RosArduinoBridgeConfig, *, n: int | None = None) -> Any:
-    return RosArduinoBridge(config) if n is None else RosArduinoBridgeN(config, n=n)
+    carry = config.host_carry
+    return RosArduinoBridge(config, carry=carry) if n is None else RosArduinoBridgeN(config, n=n, carry=carry)
 
 
 def _register() -> None:
