@@ -349,6 +349,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
         f"{_ms(link['latency_ms_median'])}, p99 {_ms(link['latency_ms_p99'])}; round trip {_ms(link['rtt_ms_median'])}",
         f"host wall time {time.perf_counter() - t0:.2f} s",
     ]
+    counts = {k: v for k, v in link["event_counts"].items() if k not in ("control_start", "gap_start", "gap_end")}
+    if counts:
+        lines.insert(1, "events: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + " (listed in --json)")
     finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
     return 0
 

@@ -363,12 +363,17 @@ class Host:
         self.core: HostCore | None = None
         self._perf0 = time.perf_counter()
         self._wall0 = time.time()
+        #: the robot's own counters, as its last TELEMETRY reported them
+        self.robot_counters: dict[str, int] = {}
 
     # the session file and events -----------------------------------------------------
 
     def _event(self, kind: str, text: str, **extra) -> None:
         t = time.perf_counter()
-        e = {"kind": kind, "text": text, "host_time_s": t - self._perf0, **extra}
+        robot_t = None
+        if self.core is not None and self.core.rows:
+            robot_t = float(self.core.log["robot_time_s"][self.core.rows - 1])
+        e = {"kind": kind, "text": text, "host_time_s": t - self._perf0, "robot_time_s": robot_t, **extra}
         self.events.append(e)
         if self.session is not None:
             self.session.event(t, e)
@@ -540,6 +545,8 @@ class Host:
         else:
             w.late = False
         w.last_rx = t_rx
+        self.robot_counters = {"crc_failures": m.crc_failures, "overruns": m.overruns,
+                               "stale_commands": m.stale_commands}
         if w.stale_prev is not None and m.stale_commands != w.stale_prev:
             w.stale_rising += 1
             if w.stale_rising >= 5:
@@ -588,6 +595,7 @@ class Host:
                 self.link.close()
                 continue
             self.reconnects += 1
+            self._ping(3)  # the round trip of the new link, not only the first one's
             # never act on telemetry from before the gap
             self.link.mark(lambda: self._event("gap_end", f"link restored after {time.perf_counter() - t_lost:.2f} s"))
             return True
@@ -620,6 +628,10 @@ class Host:
             "latency_ms_median": statistics.median(lat) if lat else None,
             "latency_ms_p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
             "late_warnings": self.late_warnings, "reconnects": self.reconnects,
+            "robot": dict(self.robot_counters),  # the robot's own TELEMETRY counters
+            "events": list(self.events),  # each: kind, text, host_time_s, robot_time_s
+            "event_counts": {k: sum(1 for e in self.events if e["kind"] == k)
+                             for k in sorted({e["kind"] for e in self.events})},
             "rx_seq_last": self.link.rx_seq.last_in,
             "control_rate_hz": self.core.control_rate_hz if self.core else None,
         }

@@ -238,7 +238,14 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
             socat.wait(timeout=5)
     assert hostp.returncode == 0, err
     m = json.loads(out[out.index("{"):])
-    assert m["link"]["reconnects"] >= 1
+    link = m["link"]
+    assert link["reconnects"] >= 1
+    # the gap in plain sight: counted and listed with both clocks; the round trip
+    # measured again on the new link; the robot's own counters reported
+    assert link["event_counts"]["gap_start"] == link["reconnects"] and link["rtt_ms_median"] is not None
+    gap = next(e for e in link["events"] if e["kind"] == "gap_start")
+    assert gap["host_time_s"] > 0 and gap["robot_time_s"] is not None and gap["robot_time_s"] > 0
+    assert set(link["robot"]) == {"crc_failures", "overruns", "stale_commands"}
     _, records, _ = read_session(session)
     kinds = [d["kind"] for k, _, d in records if k == 4]
     assert "gap_start" in kinds and "gap_end" in kinds
