@@ -108,7 +108,10 @@ def _final_xy(csv_path: Path) -> tuple[float, float]:
 
 def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     assert main(["sim", "hypotrochoid", "--duration", "20", "--out", str(tmp_path / "sim")]) == 0
-    assert main(["hil", "hypotrochoid", "--duration", "20", "--speed", "5", "--out", str(tmp_path / "hil"),
+    # --speed 2: a firmware tick is 2.5 ms of wall time, room for a COMMAND to land on the
+    # tick after its TELEMETRY even on a busy machine (at 5 it is 1 ms, and one late
+    # COMMAND moved the end by 12 mm in a clean CI run)
+    assert main(["hil", "hypotrochoid", "--duration", "20", "--speed", "2", "--out", str(tmp_path / "hil"),
                  "--record", str(tmp_path / "s.twinsession"), "--json"]) == 0
     metrics = json.loads(_last_json(capsys))
     xs, ys = _final_xy(tmp_path / "sim" / "timeseries.csv")
