@@ -25,7 +25,10 @@ def _json(out: str) -> dict:
 
 
 def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
-    base = ["hil", "hypotrochoid", "--duration", "60", "--speed", "10", "--json"]
+    # --speed 5: a firmware tick is 1 ms of wall time; at 10 (0.5 ms) the host's answer to
+    # a frame delayed by the 5 ms jitter lands ticks late often enough that one CI-style
+    # run of the clean baseline and the faulty one could differ at their last instant
+    base = ["hil", "hypotrochoid", "--duration", "60", "--speed", "5", "--json"]
     assert main(base) == 0
     clean = _json(capsys.readouterr().out)
     assert main([*base, "--drop", "0.01", "--corrupt", "0.01", "--jitter-ms", "5", "--seed", "3"]) == 0
