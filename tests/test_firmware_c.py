@@ -476,30 +476,6 @@ def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, caps
     assert _same_tracking(tmp_path, capsys, scenario, duration, "2") < 1e-3
 
 
-def test_sil_watchdog_brakes_within_its_window_when_the_host_hangs(tmp_path):
-    from helpers import TWIN, _finish, _start_emulator, _wait_for_control
-
-    session = tmp_path / "s.twinsession"
-    emu, port = _start_emulator("circle", "--speed", "1", "--firmware", "c")
-    host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        _wait_for_control(session)
-        host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
-        time.sleep(0.6)
-        host.kill()
-        host.wait(timeout=10)
-    finally:
-        if host.poll() is None:
-            host.kill()
-        _, err = _finish(emu)
-    lines = [ln for ln in err.splitlines() if "watchdog" in ln]
-    assert lines, err
-    t_stop = float(lines[0].split("t=")[1].split()[0])
-    t_last = float(lines[0].rsplit("at ", 1)[1].split()[0])
-    assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
-
-
 def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
     """firmware/fuzz/fuzz_rx.c, the libFuzzer target, under gcc's sanitizers and its own
     mutating driver (`make -C firmware fuzz` runs libFuzzer itself where clang is)."""

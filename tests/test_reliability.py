@@ -103,9 +103,17 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
     assert any(f is not None and isinstance(f.message, P.Telemetry) for f in tel)
 
 
-def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path):
+@pytest.mark.parametrize("firmware", ["dspic", "c"])
+def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, firmware):
+    if firmware == "c":
+        from hil.cfirmware import CFirmwareUnavailable, load_library
+
+        try:
+            load_library()
+        except CFirmwareUnavailable as e:  # no cc: the C firmware cannot be built here
+            pytest.skip(f"{e} (.ci/run installs it)")
     session = tmp_path / "s.twinsession"
-    emu, port = _start_emulator("circle", "--speed", "1")
+    emu, port = _start_emulator("circle", "--speed", "1", "--firmware", firmware)
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
