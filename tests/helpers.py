@@ -166,6 +166,38 @@ def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
             return m
 
 
+def wait_until(ready, what: str, *, timeout_s: float = 10.0, every_s: float = 0.01):
+    """Poll `ready()` until it is true; fail naming `what` after `timeout_s`. The one
+    way tests wait: on the event itself, never for a fixed time."""
+    deadline = time.monotonic() + timeout_s
+    while not ready():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s} s")
+        time.sleep(every_s)
+
+
+def telemetry_until(link: Link, robot_time_s: float, *, timeout_s: float = 30.0, on_frame=None) -> None:
+    """Read frames until a TELEMETRY stamped at or after `robot_time_s` (robot seconds)
+    arrives; `on_frame(message)` sees every frame on the way."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert time.monotonic() < deadline, f"no TELEMETRY at {robot_time_s} s of robot time within {timeout_s} s"
+        item = link.recv(timeout_s=0.1)
+        if item is None:
+            continue
+        m = item[1].message
+        if on_frame is not None:
+            on_frame(m)
+        if isinstance(m, P.Telemetry) and m.robot_time_us >= robot_time_s * 1e6:
+            return
+
+
+def wait_link_drained(link: Link) -> None:
+    """Until the link's reader has taken the last bytes of a port whose other end closed
+    (it ends on the end of file), so its counts are final."""
+    wait_until(lambda: not link.alive, "the link's reader to end after the emulator exited")
+
+
 def _last_json(capsys) -> str:
     out = capsys.readouterr().out
     start = out.index("{")

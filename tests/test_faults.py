@@ -8,6 +8,7 @@ import tty
 
 import numpy as np
 from cobs import cobs
+from helpers import wait_until
 
 from hil import protocol as P
 from hil.emulator import RawPort
@@ -25,15 +26,29 @@ def _frames(n: int) -> list[bytes]:
     return [P.encode(P.Pong(token=i, robot_time_us=i), i) for i in range(n)]
 
 
-def _read_all(fd: int, timeout_s: float = 0.5) -> bytes:
+def _read_all(fd: int, timeout_s: float = 0.5, *, frames: int | None = None) -> bytes:
+    """What arrives within `timeout_s`, or as soon as `frames` delimiters have."""
     os.set_blocking(fd, False)
     out, deadline = b"", time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (frames is None or out.count(b"\0") < frames):
         try:
             out += os.read(fd, 65536)
         except BlockingIOError:
             time.sleep(0.01)
     return out
+
+
+def _release(fp: FaultyPort) -> int:
+    """Poll the port until its delayed frames are out; the frames a full buffer refused."""
+    lost = 0
+
+    def out() -> bool:
+        nonlocal lost
+        lost += fp.poll()
+        return fp.waiting == 0
+
+    wait_until(out, "the delayed frames to go out", timeout_s=2.0, every_s=0.005)
+    return lost
 
 
 def test_drops_and_corruptions_are_whole_frames_and_named():
@@ -43,6 +58,7 @@ def test_drops_and_corruptions_are_whole_frames_and_named():
     for f in _frames(200):
         fp.write(f)
     got = P.Decoder()
+    # the whole half second: a corrupted byte may hide a frame's end or make a new one
     seqs = [fr.seq for fr in got.feed(_read_all(other))]
     inj = fp.injected
     assert inj.frames_sent == 200 and inj.dropped > 20 and inj.corrupted > 20
@@ -63,14 +79,12 @@ def test_latency_keeps_order_and_timed_faults_wait_for_the_arming():
     for f in _frames(20):
         fp.write(f)
     assert fp.waiting == 20 and _read_all(other, 0.01) == b""  # none before its delay
-    time.sleep(0.08)
-    assert fp.poll() == 0
-    seqs = [fr.seq for fr in P.Decoder().feed(_read_all(other, 0.1))]
+    assert _release(fp) == 0
+    seqs = [fr.seq for fr in P.Decoder().feed(_read_all(other, 0.5, frames=20))]
     assert seqs == list(range(20))  # delayed, never reordered
     fp.write(_frames(1)[0])
-    time.sleep(0.06)
-    fp.poll()
-    assert _read_all(other, 0.1)  # not armed yet: no silence, whatever the clock
+    _release(fp)
+    assert _read_all(other, 0.5, frames=1)  # not armed yet: no silence, whatever the clock
     armed[0] = 1.5  # 1.5 s after the first arming: silent, not yet closed
     fp.write(_frames(1)[0])
     assert fp.injected.silenced_bytes > 0 and fp.read() == b""

@@ -12,7 +12,6 @@ import math
 import signal
 import struct
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -499,7 +498,7 @@ def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
 def test_sil_injected_faults_are_counted_on_both_sides():
     """test_hil's fault test against the C firmware: the emulator's faults are applied to
     the C core's frames on their way out and to the host's on their way in."""
-    from helpers import _await, _report, emulator
+    from helpers import _await, _report, emulator, telemetry_until, wait_link_drained
 
     from hil.link import Link
 
@@ -508,16 +507,18 @@ def test_sil_injected_faults_are_counted_on_both_sides():
         link = Link.open(emu.port)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
         _await(link, P.Info)
-        t0 = time.monotonic()
         n_sent = 0
-        while time.monotonic() - t0 < 2.0:  # 8 s of robot time, 800 frames; commands back
-            item = link.recv(timeout_s=0.1)
-            if item is not None and isinstance(item[1].message, P.Telemetry):
+
+        def answer(m) -> None:  # a COMMAND back for every TELEMETRY
+            nonlocal n_sent
+            if isinstance(m, P.Telemetry):
                 link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
                 n_sent += 1
+
+        telemetry_until(link, 8.0, on_frame=answer)  # 800 frames
         emu.send_signal(signal.SIGTERM)
         emu.wait(timeout=10)
-        time.sleep(0.2)
+        wait_link_drained(link)
         st = link.stats()
         link.close()
     rep = _report(emu)

@@ -13,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import WALL_KEYS, _await, _last_json, _report, _telemetry_after, emulator
+from helpers import (
+    WALL_KEYS,
+    _await,
+    _last_json,
+    _report,
+    _telemetry_after,
+    emulator,
+    telemetry_until,
+    wait_link_drained,
+)
 
 from hil import protocol as P
 from hil.link import Link
@@ -31,9 +40,12 @@ def test_handshake_and_set_gains_really_change_the_pids():
 
         def first_duty() -> float:
             link.mark(lambda: None)  # forget queued frames: only what follows the step counts
-            t = _await(link, P.Telemetry).message.robot_time_us * 1e-6
-            link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
-            m = _telemetry_after(link, t + 0.02)  # a few PID ticks into the step
+            seq = link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
+            # from the frame that reports the step applied (however late it arrived), a few
+            # PID ticks into it
+            while (m := _await(link, P.Telemetry).message).last_command_seq != seq:
+                pass
+            m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.02)
             link.send(P.Command(0.0, 0.0, 0))
             return m.duty_left
 
@@ -43,7 +55,11 @@ def test_handshake_and_set_gains_really_change_the_pids():
         assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == pytest.approx(0.2)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
         assert _await(link, P.Info).message.kp == pytest.approx(0.2)  # the gains in force
-        time.sleep(0.3)
+        # the step again from rest: both wheels' counters still for two frames running
+        still = 0
+        while still < 2:
+            m = _await(link, P.Telemetry).message
+            still = still + 1 if m.w_left == 0.0 and m.w_right == 0.0 else 0
         duty_new = first_duty()
         # same step, a proportional gain 16x higher: the duty a few ticks in is far larger
         assert duty_new > 4 * duty_paper > 0
@@ -140,12 +156,10 @@ def test_injected_faults_are_counted_on_both_sides():
         link = Link.open(emu.port)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
         _await(link, P.Info)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 2.0:  # 8 s of robot time, 800 frames
-            link.recv(timeout_s=0.1)
+        telemetry_until(link, 8.0)  # 800 frames
         emu.send_signal(signal.SIGTERM)
         emu.wait(timeout=10)
-        time.sleep(0.2)  # the reader takes the last bytes
+        wait_link_drained(link)
         st = link.stats()
         link.close()
     rep = _report(emu)

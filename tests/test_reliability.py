@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import TWIN, _finish, _start_emulator, _wait_for_control
+from helpers import TWIN, _finish, _start_emulator, _wait_for_control, wait_until
 
 from hil import protocol as P
 from hil.session import EVENT, RX, read_session
@@ -119,7 +119,7 @@ def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, fir
     try:
         _wait_for_control(session)
         host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
-        time.sleep(0.6)
+        time.sleep(0.6)  # the hang itself, past the 200 ms watchdog: a duration under test
         host.kill()
         host.wait(timeout=10)
     finally:
@@ -166,7 +166,8 @@ def test_sigterm_mid_sim_leaves_no_complete_looking_files(tmp_path):
     # 600 s simulated: about 6 s of wall time, so the signal lands inside the run
     p = subprocess.Popen([*TWIN, "sim", "hypotrochoid", "--duration", "600", "--rrd", str(rrd), "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)  # past start-up, inside the run
+    # inside the run: its recording has begun
+    wait_until(lambda: (tmp_path / "h.partial.rrd").exists(), "the run to start", timeout_s=60)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 143, err

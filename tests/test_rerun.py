@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import read_rrd
+from helpers import read_rrd, wait_until
 
 from twin.cli import main
 
@@ -294,9 +294,10 @@ def test_serve_binds_to_localhost_and_stops_on_ctrl_c(tmp_path):
                 assert page.status == 200 and b"<html" in page.read(2000).lower()
             proc.send_signal(signal.SIGINT)
             assert proc.wait(timeout=15) == 0
-            time.sleep(0.5)
-            assert _listen_address(web) is None, "the web viewer outlived twin"
-            assert _listen_address(grpc) is None, "the gRPC server outlived twin"
+            # the servers are threads of twin's process, gone with it; the kernel may take
+            # a moment to drop the listening sockets
+            wait_until(lambda: _listen_address(web) is None, "the web viewer outlived twin", timeout_s=5)
+            wait_until(lambda: _listen_address(grpc) is None, "the gRPC server outlived twin", timeout_s=5)
         finally:
             if proc.poll() is None:
                 proc.kill()

@@ -360,16 +360,21 @@ def test_garbage_overlong_arguments_and_lines_without_cr_never_crash_it(tmp_path
     rng = np.random.default_rng(7)
     with (socat_pair(tmp_path) as (board, host), rab_emulator("line", "--port", board) as emu,
           serial.serial_for_url(host, baudrate=57600, timeout=0.5) as p):
-            p.write(rng.integers(0, 256, 3000, dtype=np.uint8).tobytes())  # CRs among them: replies
+            garbage = rng.integers(0, 256, 3000, dtype=np.uint8).tobytes()
+            # none of its lines asks for the baud (the command is the last byte before the
+            # first space), so the first "57600" below answers our own b
+            assert all(ln.split(b" ")[0][-1:] != b"b" for ln in garbage.split(b"\r"))
+            p.write(garbage)  # CRs among them: replies
             p.write(b"m " + b"9" * 200 + b" " + b"-" * 200 + b"\r")
             p.write(b"u 1:2:3:4:5:6:7:8:9\r")
             p.write(b"e" * 500)  # no CR at all
-            time.sleep(0.5)  # 4 kB at 57600 baud: 0.7 s on the wire
             p.write(b"\r")  # diffdrive_arduino's send_empty_msg does this to clear a half line
-            time.sleep(1.0)
-            p.reset_input_buffer()
             p.write(b"b\r")
-            assert p.read_until(b"\n") == b"57600\r\n"
+            # the board took all 4 kB (0.7 s at 57600 baud) and still answers: its replies to
+            # the garbage's CRs come first, then the baud
+            deadline = time.monotonic() + 10
+            while p.read_until(b"\n") != b"57600\r\n":
+                assert time.monotonic() < deadline, "no answer to b after the garbage"
             p.write(b"m 10 10\r")
             assert p.read_until(b"\n") == b"OK\r\n"
     assert emu.alive_at_end, emu.err
