@@ -123,10 +123,14 @@ WALL_KEYS = {"wall_time_s", "real_time_factor", "link", "replay"}
 
 
 @contextlib.contextmanager
-def emulator(*args: str, port: str | None = None):
+def emulator(*args: str, port: str | None = None, firmware: str | None = None):
+    """`twin emulate` in a process; `.port` while it runs, then `.report` (its stdout),
+    `.err` (its stderr) and `.alive_at_end` (it had not exited by itself)."""
     cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--json"]
     if port is not None:
         cmd += ["--port", port]
+    if firmware is not None:
+        cmd += ["--firmware", firmware]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -134,16 +138,30 @@ def emulator(*args: str, port: str | None = None):
         proc.port = line.split()[1]
         yield proc
     finally:
-        if proc.poll() is None:
+        proc.alive_at_end = proc.poll() is None
+        if proc.alive_at_end:
             proc.send_signal(signal.SIGTERM)
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        proc.report = proc.stdout.read()
+        proc.report, proc.err = proc.stdout.read(), proc.stderr.read()
         proc.stdout.close()
         proc.stderr.close()
+
+
+def needs_firmware(firmware: str) -> None:
+    """Skip, saying why, where the C firmware cannot be built (no cc)."""
+    if firmware == "c":
+        import pytest
+
+        from hil.cfirmware import CFirmwareUnavailable, load_library
+
+        try:
+            load_library()
+        except CFirmwareUnavailable as e:
+            pytest.skip(f"{e} (.ci/run installs it)")
 
 
 def _report(proc) -> dict:

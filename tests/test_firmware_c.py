@@ -9,7 +9,6 @@ from __future__ import annotations
 import ctypes
 import json
 import math
-import signal
 import struct
 import subprocess
 from pathlib import Path
@@ -493,41 +492,3 @@ def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):
     assert shutil.which(str(exe))
     run = subprocess.run([str(exe), "20000", "3"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0 and "no promise broken" in run.stdout, run.stdout + run.stderr
-
-
-def test_sil_injected_faults_are_counted_on_both_sides():
-    """test_hil's fault test against the C firmware: the emulator's faults are applied to
-    the C core's frames on their way out and to the host's on their way in."""
-    from helpers import _await, _report, emulator, telemetry_until, wait_link_drained
-
-    from hil.link import Link
-
-    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7",
-                  "--firmware", "c") as emu:
-        link = Link.open(emu.port)
-        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        _await(link, P.Info)
-        n_sent = 0
-
-        def answer(m) -> None:  # a COMMAND back for every TELEMETRY
-            nonlocal n_sent
-            if isinstance(m, P.Telemetry):
-                link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
-                n_sent += 1
-
-        telemetry_until(link, 8.0, on_frame=answer)  # 800 frames
-        emu.send_signal(signal.SIGTERM)
-        emu.wait(timeout=10)
-        wait_link_drained(link)
-        st = link.stats()
-        link.close()
-    rep = _report(emu)
-    lost = rep["dropped"] + rep["corrupted"]
-    assert rep["dropped"] > 10 and rep["corrupted"] > 10
-    rejected = st.decoder["crc_failures"] + st.decoder["cobs_errors"] + st.decoder["bad_length"]
-    assert rep["corrupted"] <= rejected <= 2 * rep["corrupted"]
-    assert lost - 2 <= st.seq_gaps <= lost
-    assert st.frames_received - 1 + lost == rep["telemetry_sent"]
-    # the way in: every frame the line garbled is one the C core dropped and counted
-    assert rep["corrupted_in"] > 10 and rep["rx_crc_failures"] == rep["corrupted_in"]
-    assert rep["rx_frames"] + rep["dropped_in"] + rep["corrupted_in"] == rep["frames_in"]

@@ -20,6 +20,7 @@ from helpers import (
     _report,
     _telemetry_after,
     emulator,
+    needs_firmware,
     telemetry_until,
     wait_link_drained,
 )
@@ -151,12 +152,22 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
         assert np.array_equal(live[col], again[col], equal_nan=True), col
 
 
-def test_injected_faults_are_counted_on_both_sides():
-    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7") as emu:
+@pytest.mark.parametrize("firmware", ["dspic", "c"])
+def test_injected_faults_are_counted_on_both_sides(firmware):
+    """The faults act on the robot's frames on their way out and the host's on their way
+    in, whichever firmware speaks them (the C one: software in the loop)."""
+    needs_firmware(firmware)
+    with emulator("line", "--speed", "4", "--drop", "0.05", "--corrupt", "0.05", "--seed", "7",
+                  firmware=firmware) as emu:
         link = Link.open(emu.port)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
         _await(link, P.Info)
-        telemetry_until(link, 8.0)  # 800 frames
+
+        def answer(m) -> None:  # a COMMAND back for every TELEMETRY
+            if isinstance(m, P.Telemetry):
+                link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
+
+        telemetry_until(link, 8.0, on_frame=answer)  # 800 frames
         emu.send_signal(signal.SIGTERM)
         emu.wait(timeout=10)
         wait_link_drained(link)
@@ -173,6 +184,9 @@ def test_injected_faults_are_counted_on_both_sides():
     assert lost - 2 <= st.seq_gaps <= lost
     telemetry_received = st.frames_received - 1  # the INFO
     assert telemetry_received + lost == rep["telemetry_sent"]
+    # the way in: every frame the line garbled is one the firmware dropped and counted
+    assert rep["corrupted_in"] > 10 and rep["rx_crc_failures"] == rep["corrupted_in"]
+    assert rep["rx_frames"] + rep["dropped_in"] + rep["corrupted_in"] == rep["frames_in"]
 
 
 def test_a_run_over_a_noisy_link_goes_on(tmp_path, capsys):

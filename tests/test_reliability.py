@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import TWIN, _finish, _start_emulator, _wait_for_control, wait_until
+from helpers import TWIN, _finish, _start_emulator, _wait_for_control, needs_firmware, wait_until
 
 from hil import protocol as P
 from hil.session import EVENT, RX, read_session
@@ -105,13 +105,7 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
 
 @pytest.mark.parametrize("firmware", ["dspic", "c"])
 def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, firmware):
-    if firmware == "c":
-        from hil.cfirmware import CFirmwareUnavailable, load_library
-
-        try:
-            load_library()
-        except CFirmwareUnavailable as e:  # no cc: the C firmware cannot be built here
-            pytest.skip(f"{e} (.ci/run installs it)")
+    needs_firmware(firmware)
     session = tmp_path / "s.twinsession"
     emu, port = _start_emulator("circle", "--speed", "1", "--firmware", firmware)
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],

@@ -10,15 +10,14 @@ import math
 import os
 import select
 import shutil
-import signal
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 import serial
+from helpers import emulator
 
 from hil.ros_arduino_bridge import BadReply, InvalidCommand, RabClient, ReplyTimeout
 from twin.firmwares import model_config
@@ -239,24 +238,8 @@ def socat_pair(tmp_path):
         proc.wait(timeout=5)
 
 
-@contextlib.contextmanager
 def rab_emulator(*args: str):
-    cmd = [sys.executable, "-m", "twin.cli", "emulate", *args, "--firmware", "ros_arduino_bridge", "--json"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("PORT "), (line, proc.stderr.read() if proc.poll() is not None else "")
-        proc.port = line.split()[1]
-        yield proc
-    finally:
-        alive = proc.poll() is None
-        if alive:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=10)
-        proc.alive_at_end = alive
-        proc.out, proc.err = proc.stdout.read(), proc.stderr.read()
-        proc.stdout.close()
-        proc.stderr.close()
+    return emulator(*args, firmware="ros_arduino_bridge")
 
 
 class DiffdriveArduino:
