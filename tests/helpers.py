@@ -7,6 +7,7 @@ import contextlib
 import json
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -50,6 +51,34 @@ def _mutate(wire: bytes, rng) -> bytes:
         i = int(rng.integers(1, len(b) - 1))
         del b[i]
     return bytes(b)
+
+
+def fuzz_pieces(total: int, rng: np.random.Generator):
+    """The seeded stress stream, piece by piece, until `total` bytes: (kind, wire,
+    piece), where kind is "valid" (piece is the frame `wire` of a random message),
+    "mutated" (piece is `wire` mutated) or "garbage" (random bytes)."""
+    msgs = list(P.MESSAGES.values())
+    fed = 0
+    while fed < total:
+        r = rng.random()
+        cls = msgs[int(rng.integers(0, len(msgs)))]
+        vals = []
+        for code in cls.LAYOUT.format.lstrip("<"):
+            if code == "f":
+                vals.append(float(np.float32(rng.normal(0, 100))))
+            else:
+                size = struct.calcsize(code)
+                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
+                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
+        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
+        if r < 0.5:
+            kind, piece = "valid", wire
+        elif r < 0.8:
+            kind, piece = "mutated", _mutate(wire, rng)
+        else:
+            kind, piece = "garbage", rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
+        yield kind, wire, piece
+        fed += len(piece)
 
 
 def read_rrd(path: Path) -> dict:

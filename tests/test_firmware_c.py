@@ -9,7 +9,6 @@ from __future__ import annotations
 import ctypes
 import json
 import math
-import struct
 import subprocess
 from pathlib import Path
 
@@ -30,7 +29,7 @@ try:
 except CFirmwareUnavailable as e:  # no cc: the module says why and runs nothing
     pytest.skip(f"{e} (.ci/run installs it)", allow_module_level=True)
 
-from helpers import _mutate, _parse_doc_examples
+from helpers import _parse_doc_examples, fuzz_pieces
 
 F32 = np.float32
 
@@ -124,30 +123,7 @@ def test_telemetry_carries_the_tick_and_the_counters():
 
 def _corpus(total: int, seed: int = 2026) -> bytes:
     """test_fuzz.test_seeded_stress's stream: valid frames, mutated frames, garbage."""
-    rng = np.random.default_rng(seed)
-    msgs = list(P.MESSAGES.values())
-    chunks, fed = [], 0
-    while fed < total:
-        r = rng.random()
-        cls = msgs[int(rng.integers(0, len(msgs)))]
-        vals = []
-        for code in cls.LAYOUT.format.lstrip("<"):
-            if code == "f":
-                vals.append(float(np.float32(rng.normal(0, 100))))
-            else:
-                size = struct.calcsize(code)
-                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
-                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
-        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
-        if r < 0.5:
-            piece = wire
-        elif r < 0.8:
-            piece = _mutate(wire, rng)
-        else:
-            piece = rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
-        chunks.append(piece)
-        fed += len(piece)
-    return b"".join(chunks)
+    return b"".join(piece for _, _, piece in fuzz_pieces(total, np.random.default_rng(seed)))
 
 
 def _feed_both(stream: bytes, rng) -> tuple[CFirmware, P.Decoder, int]:

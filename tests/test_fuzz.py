@@ -9,10 +9,8 @@ that get through stay within what a 16-bit CRC allows.
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
-from helpers import _mutate
+from helpers import fuzz_pieces
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -63,38 +61,19 @@ def test_frames_in_any_garbage_and_chunking_come_out(parts, tail, cuts):
 def test_seeded_stress(request):
     total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
     rng = np.random.default_rng(2026)
-    msgs = [c for c in P.MESSAGES.values()]
     dec = P.Decoder()
     sent_valid: list[bytes] = []
     mutated = garbage_runs = 0
-    fed = 0
     chunks: list[bytes] = []
-    while fed < total:
-        r = rng.random()
-        cls = msgs[int(rng.integers(0, len(msgs)))]
-        vals = []
-        for code in cls.LAYOUT.format.lstrip("<"):
-            if code == "f":
-                vals.append(float(np.float32(rng.normal(0, 100))))
-            else:
-                size = struct.calcsize(code)
-                lo, hi = (-(2 ** (8 * size - 1)), 2 ** (8 * size - 1)) if code.islower() else (0, 2 ** (8 * size))
-                vals.append(int(rng.integers(lo, hi, dtype=np.int64 if size < 8 else np.uint64)))
-        wire = P.encode(cls(*vals), int(rng.integers(0, 65536)))
-        if r < 0.5:
-            piece = wire
+    for kind, wire, piece in fuzz_pieces(total, rng):
+        # two flips of the same bit are not a corruption after all
+        if kind == "valid" or (kind == "mutated" and piece == wire):
             sent_valid.append(P.Decoder().feed(wire)[0].body)
-        elif r < 0.8:
-            piece = _mutate(wire, rng)
-            if piece == wire:  # two flips of the same bit: not a corruption after all
-                sent_valid.append(P.Decoder().feed(wire)[0].body)
-            else:
-                mutated += 1
+        elif kind == "mutated":
+            mutated += 1
         else:
-            piece = rng.integers(0, 256, int(rng.integers(1, 120)), dtype=np.uint8).tobytes()
             garbage_runs += 1 + piece.count(0)
         chunks.append(piece)
-        fed += len(piece)
     stream = b"".join(chunks)
     out = []
     i = 0
