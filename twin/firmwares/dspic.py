@@ -16,8 +16,9 @@ both), so robot i of a batch equals a single run to the last bit.
 Behaviour, as the firmware would have it:
 - measured speed = (count difference) / cpr * 2 pi * rate: the only view of the wheels;
 - two PIDs (`controllers.pid`), one per wheel, on setpoint minus measured speed;
-- a watchdog: no valid setpoint for `watchdog_s` brakes both wheels (duty 0, which on an
-  H-bridge in brake mode shorts the motor) and disarms; it stays disarmed (latched)
+- a watchdog: no valid setpoint for more than `watchdog_s` (in whole microseconds, as the C
+  core counts) brakes both wheels (duty 0, which on an H-bridge in brake mode shorts the
+  motor) and disarms; it stays disarmed (latched)
   until the host arms it again with a command;
 - the gains can change at run time (`set_gains`), the paper's reason to keep the
   firmware fixed and tune from the PC.
@@ -87,7 +88,9 @@ class DsPicFirmware:
         self.config = config
         self.n = n
         self._pid = config.pid
-        self._watchdog_s = config.watchdog_s
+        # integer microseconds, as the C core and the protocol count them: float seconds
+        # made (k + 40) * 5 ms - k * 5 ms exceed 0.2 s for two k in five, a tick early
+        self._watchdog_us = round(config.watchdog_s * 1e6)
         self._rad_per_count_tick = 2.0 * math.pi / np.asarray(config.encoder_cpr) * config.rate_hz
         if n is None:
             self._rad_per_count_tick = float(self._rad_per_count_tick)
@@ -108,7 +111,7 @@ class DsPicFirmware:
         self.counts = [0, 0] if self.n is None else [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
         self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
         self._prev_counts: list | None = None
-        self._last_command_s: float | None = None
+        self._last_command_us: int | None = None
         self.armed = self._flags()
         self.watchdog_tripped = self._flags()
         self.saturated = [self._flags(), self._flags()]
@@ -133,7 +136,7 @@ class DsPicFirmware:
         which is the latch. `enable=False` stops and disarms."""
         self.setpoint_rad_s[0] = w_left
         self.setpoint_rad_s[1] = w_right
-        self._last_command_s = now_s
+        self._last_command_us = round(now_s * 1e6)
         if not enable:
             self._disarm(True)
         elif not arm:
@@ -201,7 +204,8 @@ class DsPicFirmware:
             meas[1] = (counts_right - prev[1]) * k
             prev[0] = counts_left
             prev[1] = counts_right
-        if self.armed and (self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s):
+        if self.armed and (self._last_command_us is None
+                           or round(now_s * 1e6) - self._last_command_us > self._watchdog_us):
             self.watchdog_tripped = True
             self._disarm(True)
         if not self.armed:
@@ -220,7 +224,7 @@ class DsPicFirmware:
         """`_tick_float` for N robots: the robots that are not armed keep their PID state
         and get duty 0, as the single firmware returns early for them."""
         self._sample(counts_left, counts_right)
-        if self._last_command_s is None or now_s - self._last_command_s > self._watchdog_s:
+        if self._last_command_us is None or round(now_s * 1e6) - self._last_command_us > self._watchdog_us:
             trip = self.armed.copy()
             if trip.any():
                 self.watchdog_tripped = self.watchdog_tripped | trip
@@ -243,5 +247,6 @@ class DsPicFirmware:
 
     @property
     def last_command_s(self) -> float | None:
-        """When the last valid setpoint arrived (s), or None: what the watchdog counts from."""
-        return self._last_command_s
+        """When the last valid setpoint arrived (s), or None: what the watchdog counts from
+        (in whole microseconds, as `round(now_s * 1e6)`)."""
+        return None if self._last_command_us is None else self._last_command_us * 1e-6
