@@ -45,7 +45,7 @@ class _Config(ctypes.Structure):
     _fields_ = [
         ("encoder_cpr", ctypes.c_uint32), ("rate_hz", ctypes.c_uint16), ("telemetry_every", ctypes.c_uint16),
         ("watchdog_us", ctypes.c_uint32), ("kp", ctypes.c_float), ("ki", ctypes.c_float), ("kd", ctypes.c_float),
-        ("wheel_limit_rad_s", ctypes.c_float),
+        ("wheel_limit_rad_s", ctypes.c_float), ("supply_voltage_v", ctypes.c_float),
     ]
 
 
@@ -104,6 +104,7 @@ def load_library() -> ctypes.CDLL:
         "fw_dropped_frames": (ctypes.c_uint32, [st]),
         "fw_rx_stats": (None, [st, ctypes.POINTER(_RxStats)]),
         "fw_gains": (None, [st, f32p, f32p, f32p]),
+        "fw_pid_state": (None, [st, ctypes.c_int, f32p, f32p, f32p]),
         "fw_sizeof_state": (ctypes.c_size_t, []),
         "fw_sizeof_config": (ctypes.c_size_t, []),
         "fw_crc16": (ctypes.c_uint16, [ctypes.c_char_p, ctypes.c_size_t]),
@@ -153,7 +154,7 @@ class CFirmware:
         self.wheel_limit_rad_s = wheel_limit_rad_s
         self._cfg = _Config(encoder_cpr=config.encoder_cpr, rate_hz=round(rate), telemetry_every=round(every),
                             watchdog_us=round(config.watchdog_s * 1e6), kp=config.kp, ki=config.ki, kd=config.kd,
-                            wheel_limit_rad_s=wheel_limit_rad_s)
+                            wheel_limit_rad_s=wheel_limit_rad_s, supply_voltage_v=config.supply_voltage_v)
         self._mem = ctypes.create_string_buffer(lib.fw_sizeof_state())
         self._st = ctypes.cast(self._mem, ctypes.c_void_p)
         if lib.fw_init(self._st, ctypes.byref(self._cfg)) != 0:
@@ -283,6 +284,13 @@ class CFirmware:
     def dropped_frames(self) -> int:
         """Frames dropped for any reason: TELEMETRY's crc_failures before its u16 wrap."""
         return int(self._lib.fw_dropped_frames(self._st))
+
+    def pid_state(self, side: int) -> tuple[float, float, float]:
+        """One wheel's PID state (0 left, 1 right): integral and filtered derivative terms
+        (duty), and the last error (rad/s), as `controllers.pid.PIDState` holds them."""
+        v = [ctypes.c_float() for _ in range(3)]
+        self._lib.fw_pid_state(self._st, side, *(ctypes.byref(x) for x in v))
+        return v[0].value, v[1].value, v[2].value
 
     @property
     def rx_stats(self) -> dict[str, int]:

@@ -57,7 +57,7 @@ from .faults import Faults, FaultyPort, Injected, PortClosed, PortGone
 
 __all__ = ["Emulator", "EmulatorOptions", "Injected", "PortClosed", "PortGone", "RawPort", "wire_status"]
 
-FIRMWARE_VERSION = (0, 4, 0)
+FIRMWARE_VERSION = (0, 5, 0)  # 0.5: INFO carries the wheel limit and the supply
 
 
 
@@ -303,7 +303,8 @@ class Emulator:
             self._send(P.Info(layout_hash=P.LAYOUT_HASH, fw_major=FIRMWARE_VERSION[0], fw_minor=FIRMWARE_VERSION[1],
                               fw_patch=FIRMWARE_VERSION[2], encoder_cpr=c.encoder_cpr,
                               firmware_rate_hz=round(c.rate_hz), telemetry_rate_hz=round(self.telemetry_rate_hz),
-                              watchdog_ms=round(c.watchdog_s * 1e3), kp=c.kp, ki=c.ki, kd=c.kd))
+                              watchdog_ms=round(c.watchdog_s * 1e3), kp=c.kp, ki=c.ki, kd=c.kd,
+                              wheel_limit_rad_s=self.wheel_limit, supply_voltage_v=c.supply_voltage_v))
         elif isinstance(m, P.Command):
             if not P.seq_newer(frame.seq, self.last_cmd_seq):
                 self.counters.stale += 1

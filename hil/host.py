@@ -31,7 +31,7 @@ import contextlib
 import math
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -90,7 +90,8 @@ class LinkFailure(TwinError):
 def firmware_settings(info: P.Info) -> dict[str, Any]:
     """What the robot's INFO says of its firmware, as `[firmware]` keys of the paper's kind."""
     return {"encoder_cpr": info.encoder_cpr, "rate_hz": float(info.firmware_rate_hz),
-            "watchdog_s": max(info.watchdog_ms, 1) / 1e3, "kp": info.kp, "ki": info.ki, "kd": info.kd}
+            "watchdog_s": max(info.watchdog_ms, 1) / 1e3, "kp": info.kp, "ki": info.ki, "kd": info.kd,
+            "supply_voltage_v": info.supply_voltage_v}
 
 
 @dataclass(frozen=True)
@@ -100,14 +101,16 @@ class RobotLink:
 
     firmware_settings: dict[str, Any]
     control_rate_hz: float | None = None
+    wheel_limit_rad_s: float | None = None  # the robot's own clamp (rule 4), where it says
 
     @classmethod
     def from_info(cls, info: P.Info) -> RobotLink:
-        """Our protocol's INFO: the robot says its rates, resolution and gains."""
-        return cls(firmware_settings(info), float(info.telemetry_rate_hz))
+        """Our protocol's INFO: the robot says its rates, resolution, gains, limit and supply."""
+        return cls(firmware_settings(info), float(info.telemetry_rate_hz), info.wheel_limit_rad_s)
 
     def as_meta(self) -> dict[str, Any]:
-        return {"firmware_settings": self.firmware_settings, "control_rate_hz": self.control_rate_hz}
+        return {"firmware_settings": self.firmware_settings, "control_rate_hz": self.control_rate_hz,
+                "wheel_limit_rad_s": self.wheel_limit_rad_s}
 
 
 NAN = math.nan
@@ -160,6 +163,13 @@ class HostCore:
         # the robot's word (INFO), not the scenario, says how it runs
         self.config = cfg = resolve(sc, self.robot, control_rate_hz=link.control_rate_hz,
                                     firmware_overrides=link.firmware_settings)
+        lim = link.wheel_limit_rad_s
+        if lim is not None and lim < np.float32(cfg.tracking.wheel_speed_max_rad_s):  # INFO's f32
+            # the law scales both wheels to the robot's clamp, keeping the curvature,
+            # rather than leave rule 4 to clamp one wheel and bend the path
+            cfg = replace(cfg, tracking=replace(cfg.tracking, wheel_speed_max_rad_s=lim),
+                          limits=replace(cfg.limits, wheel_speed_max_rad_s=lim))
+        self.config = cfg
         self.control_rate_hz = cfg.control_rate_hz
         self.supply_v = cfg.firmware.supply_voltage_v
         self.cpr = cfg.firmware.encoder_cpr

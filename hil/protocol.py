@@ -97,7 +97,7 @@ class Info(Message):
 
     TYPE: ClassVar[int] = 0x02
     NAME: ClassVar[str] = "INFO"
-    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<IBBHIHHHfff")
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<IBBHIHHHfffff")
     layout_hash: int = 0  # the firmware's LAYOUT_HASH: first, so it reads in any version
     fw_major: int = 0
     fw_minor: int = 0
@@ -109,6 +109,9 @@ class Info(Message):
     kp: float = 0.0  # PID gains in force: duty per rad/s of error, per rad, per rad/s^2
     ki: float = 0.0
     kd: float = 0.0
+    # what a host cannot otherwise know: the clamp of rule 4, and what duty 1 means in volts
+    wheel_limit_rad_s: float = 0.0  # setpoints beyond +-this are clamped, rad/s at the wheel
+    supply_voltage_v: float = 0.0  # the H-bridge supply: motor voltage = duty x this
 
 
 @dataclass(frozen=True)

@@ -109,7 +109,8 @@ def _fake_robot(info: P.Info, *, version: int = P.PROTOCOL_VERSION):
 
 
 INFO = P.Info(layout_hash=P.LAYOUT_HASH, fw_major=9, fw_minor=0, fw_patch=0, encoder_cpr=6400,
-              firmware_rate_hz=200, telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0)
+              firmware_rate_hz=200, telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0,
+              wheel_limit_rad_s=9.9, supply_voltage_v=12.0)
 
 
 @pytest.mark.parametrize("info, version, words", [

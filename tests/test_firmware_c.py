@@ -393,7 +393,7 @@ def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
     with emulator("line", "--speed", "2", "--firmware", "c") as emu, Link.open(emu.port) as link:
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
         info = _await(link, P.Info).message
-        assert (info.layout_hash, info.fw_major, info.fw_minor) == (P.LAYOUT_HASH, 0, 5)
+        assert (info.layout_hash, info.fw_major, info.fw_minor) == (P.LAYOUT_HASH, 0, 6)
         assert info.encoder_cpr == 6400 and info.firmware_rate_hz == 200 and info.telemetry_rate_hz == 100
         seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
         ack = _await(link, P.GainsAck).message

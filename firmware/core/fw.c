@@ -11,7 +11,7 @@
 
 /* payload lengths, by type (docs/protocol.md, "Messages") */
 #define LEN_HELLO 4u
-#define LEN_INFO 30u
+#define LEN_INFO 38u
 #define LEN_COMMAND 9u
 #define LEN_SET_GAINS 12u
 #define LEN_PING 8u
@@ -184,7 +184,7 @@ static void disarm(fw_state_t *fw) {
     fw->armed = 0;
     fw->duty[0] = fw->duty[1] = 0.0f;
     /* docs/protocol.md: SAT is "the duty is at its limit this tick", and a disarmed
-     * duty is 0 (twin/firmware.py keeps the last armed tick's flags) */
+     * duty is 0, so SAT is clear while disarmed */
     fw->saturated[0] = fw->saturated[1] = 0;
     pid_clear(fw);
 }
@@ -360,6 +360,8 @@ static void on_hello(fw_state_t *fw) {
     put_f32(p + 18, c->kp);
     put_f32(p + 22, c->ki);
     put_f32(p + 26, c->kd);
+    put_f32(p + 30, c->wheel_limit_rad_s);
+    put_f32(p + 34, c->supply_voltage_v);
     (void)send_frame(fw, FW_MSG_INFO, p, LEN_INFO);
 }
 
@@ -515,6 +517,7 @@ fw_config_t fw_config_default(void) {
     c.ki = 0.1573f;
     c.kd = 0.0f;
     c.wheel_limit_rad_s = 9.9f;
+    c.supply_voltage_v = 12.0f;
     return c;
 }
 
@@ -522,7 +525,8 @@ int fw_init(fw_state_t *fw, const fw_config_t *cfg) {
     memset(fw, 0, sizeof *fw);
     if (cfg->encoder_cpr == 0 || cfg->rate_hz == 0 || cfg->telemetry_every == 0 ||
         cfg->rate_hz % cfg->telemetry_every != 0 || !finite_f32(cfg->wheel_limit_rad_s) ||
-        !(cfg->wheel_limit_rad_s > 0.0f)) {
+        !(cfg->wheel_limit_rad_s > 0.0f) || !finite_f32(cfg->supply_voltage_v) ||
+        !(cfg->supply_voltage_v > 0.0f)) {
         return -1;
     }
     fw->cfg = *cfg;
@@ -531,7 +535,7 @@ int fw_init(fw_state_t *fw, const fw_config_t *cfg) {
         return -1;
     }
     fw->dt_s = 1.0f / (float)cfg->rate_hz;
-    /* twin/firmware.py: 2 pi / cpr * rate, in that order */
+    /* twin/firmwares/dspic.py and docs/protocol.md: 2 pi / cpr * rate, in that order */
     fw->rad_s_per_count = FW_TWO_PI / (float)cfg->encoder_cpr * (float)cfg->rate_hz;
     fw_reset(fw);
     return 0;
@@ -557,6 +561,13 @@ int fw_last_command_us(const fw_state_t *fw, uint64_t *out) {
     if (!fw->have_last_command) return -1;
     *out = fw->last_command_us;
     return 0;
+}
+
+void fw_pid_state(const fw_state_t *fw, int side, float *integral, float *derivative, float *prev_error) {
+    const fw_pid_t *p = &fw->pid[side ? 1 : 0];
+    *integral = p->integral;
+    *derivative = p->derivative;
+    *prev_error = p->prev_error;
 }
 
 void fw_gains(const fw_state_t *fw, float *kp, float *ki, float *kd) {

@@ -14,9 +14,10 @@
  * a board that takes bytes in an interrupt queues them and calls fw_rx_bytes from the
  * same context as fw_tick.
  *
- * The wheel PID is controllers/pid.py's float PI with clamping anti-windup and the
- * encoder differencing of twin/firmware.py, the same operations in the same order in
- * f32 (a test holds the duties to the Python's).
+ * The wheel PID is docs/protocol.md's "The wheel PID": controllers/pid.py's float PI
+ * with clamping anti-windup and the encoder differencing of twin/firmwares/dspic.py,
+ * the same operations in the same order in f32 (tests hold the duties to the Python's
+ * and to the document's worked example).
  */
 #ifndef FW_H
 #define FW_H
@@ -26,9 +27,10 @@
 
 #include "fw_limits.h"
 
-/* the firmware's own version, sent in INFO (the Python emulator says 0.4.0) */
+/* the firmware's own version, sent in INFO (the Python emulator says 0.5.0); 0.6: INFO
+ * carries the wheel limit and the supply voltage */
 #define FW_VERSION_MAJOR 0u
-#define FW_VERSION_MINOR 5u
+#define FW_VERSION_MINOR 6u
 #define FW_VERSION_PATCH 0u
 
 /* message types */
@@ -61,7 +63,8 @@ typedef struct {
     uint16_t telemetry_every;  /* PID ticks per TELEMETRY frame (telemetry rate = rate_hz / this) */
     uint32_t watchdog_us;      /* no valid COMMAND for longer than this brakes and disarms */
     float kp, ki, kd;          /* duty per rad/s, per rad, per rad/s^2 */
-    float wheel_limit_rad_s;   /* setpoints beyond this are clamped (rule 4) */
+    float wheel_limit_rad_s;   /* setpoints beyond this are clamped (rule 4); in INFO */
+    float supply_voltage_v;    /* the H-bridge supply, V: duty 1 is this on the motor; in INFO */
 } fw_config_t;
 
 /* What the receiver did with every byte, by reason: the names and meanings of
@@ -90,7 +93,7 @@ typedef struct {
     float dt_s;                  /* 1 / rate_hz */
     float rad_s_per_count;       /* 2 pi / cpr * rate: one count in one period, as rad/s */
 
-    /* the wheels (twin/firmware.py's Firmware) */
+    /* the wheels (twin/firmwares/dspic.py's DsPicFirmware) */
     float setpoint[2];
     float measured[2];
     float duty[2];
@@ -131,12 +134,12 @@ typedef struct {
 } fw_state_t;
 
 /* The paper's firmware: 6400 counts/rev, 200 Hz PIDs, 100 Hz telemetry, 200 ms
- * watchdog, Table 1's gains, the 9.9 rad/s wheel limit. */
+ * watchdog, Table 1's gains, the 9.9 rad/s wheel limit, a 12 V supply. */
 fw_config_t fw_config_default(void);
 
 /* 0 on success; -1 when the config is unusable (a zero rate, cpr or telemetry_every,
  * a telemetry_every that does not divide rate_hz, gains not finite or negative, a
- * limit not finite or <= 0). The state is then left zeroed and disarmed. */
+ * limit or a supply not finite or <= 0). The state is then left zeroed and disarmed. */
 int fw_init(fw_state_t *fw, const fw_config_t *cfg);
 
 /* The wheels' state only (Firmware.reset): PIDs, counts, duties, watchdog and ARM;
@@ -188,6 +191,8 @@ float fw_setpoint(const fw_state_t *fw, int side);
 int32_t fw_counts(const fw_state_t *fw, int side);
 uint32_t fw_ticks(const fw_state_t *fw);
 int fw_last_command_us(const fw_state_t *fw, uint64_t *out);  /* 0 and *out, or -1: none yet */
+/* one wheel's PID state (docs/protocol.md, "The wheel PID"): I, D (duty) and the last error (rad/s) */
+void fw_pid_state(const fw_state_t *fw, int side, float *integral, float *derivative, float *prev_error);
 int fw_streaming(const fw_state_t *fw);
 int fw_arm_seen(const fw_state_t *fw);
 uint32_t fw_stale_commands(const fw_state_t *fw);
