@@ -148,6 +148,26 @@ def r_hello_info(robot):
     assert info.layout_hash == P.LAYOUT_HASH and info.firmware_rate_hz == RATE_HZ
     assert info.telemetry_rate_hz == RATE_HZ // EVERY and info.watchdog_ms == 200 and info.encoder_cpr > 0
     assert info.kp == pytest.approx(0.0127) and info.ki == pytest.approx(0.1573) and info.kd == 0.0
+    assert info.wheel_limit_rad_s == pytest.approx(9.9) and info.supply_voltage_v == pytest.approx(12.0)
+
+
+def r_hello_hash_not_checked(robot):
+    """“The robot does not check HELLO's layout_hash; the host checks INFO's.”"""
+    robot.send(P.encode(P.Hello(layout_hash=0xDEADBEEF), 0))
+    robot.step()
+    (info,) = [f.message for f in frames(robot) if isinstance(f.message, P.Info)]
+    assert info.layout_hash == P.LAYOUT_HASH
+
+
+def r_last_command_seq_zero_before_any_command(robot):
+    """“last_command_seq is 0 until the first COMMAND of a session is applied.”"""
+    hello(robot)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 700)
+    robot.step(EVERY)
+    assert telemetry(robot)[-1].last_command_seq == 700
+    hello(robot)
+    robot.step(EVERY)
+    assert telemetry(robot)[-1].last_command_seq == 0
 
 
 def r_streaming_every_n_ticks_with_the_ticks_time(robot):
@@ -290,14 +310,15 @@ def _trip_tick(robot, last_cmd_k: int, ticks: int) -> int | None:
 
 
 def r_watchdog(robot):
-    """Rule 2: “With no such COMMAND for watchdog_ms ... sets both duties to 0 ... clears
-    ARMED and sets WATCHDOG.” Within one telemetry period of the deadline."""
+    """Rule 2: “With no such COMMAND for more than watchdog_ms ... sets both duties to 0
+    ... clears ARMED and sets WATCHDOG.” “at 200 Hz and 200 ms, the 41st tick after
+    it”: the first TELEMETRY from that tick on reports it, none before."""
     hello(robot)
     _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 1)
     robot.step()
     last_k = robot.k - 1
     k = _trip_tick(robot, last_k, 60)
-    assert k is not None and 0.2 <= (k - last_k) * DT <= 0.2 + EVERY * DT + 1e-9, k
+    assert k == last_k + 41 + (last_k + 41) % EVERY, (k, last_k)
 
 
 def r_stale_does_not_feed_the_watchdog(robot):
@@ -314,10 +335,26 @@ def r_stale_does_not_feed_the_watchdog(robot):
     assert k is not None and (k - last_k) * DT <= 0.2 + EVERY * DT + 1e-9
 
 
+def r_watchdog_only_while_armed(robot):
+    """Rule 2: “The check runs only while armed: a disarmed robot has nothing to stop,
+    never sets WATCHDOG, and is not watched between HELLO and the first COMMAND with ARM”"""
+    hello(robot)
+    robot.step(100)  # 0.5 s after HELLO, no COMMAND
+    tel = telemetry(robot)
+    assert len(tel) == 50 and all(not t.status & (P.STATUS_WATCHDOG | P.STATUS_ARMED) for t in tel)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 1)
+    robot.step(EVERY * 2)
+    assert telemetry(robot)[-1].status & P.STATUS_ARMED
+    _cmd(robot, 0.0, 0.0, 0, 2)  # stop and disarm
+    robot.step(100)
+    tel = telemetry(robot)
+    assert len(tel) == 50 and all(not t.status & (P.STATUS_WATCHDOG | P.STATUS_ARMED) for t in tel)
+
+
 def r_latch(robot):
     """Rule 3: “A disarmed robot stays disarmed, whatever setpoints arrive, until a
-    COMMAND carries ARM. That COMMAND arms it and clears WATCHDOG. A COMMAND without
-    ENABLE stops the wheels and disarms.”"""
+    COMMAND carries ENABLE and ARM. That COMMAND arms it, clears WATCHDOG and resets the
+    PID integrators. A COMMAND without ENABLE stops the wheels and disarms”"""
     hello(robot)
     _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 1)
     robot.step(60)  # the watchdog trips
@@ -338,9 +375,52 @@ def r_latch(robot):
     assert not t.status & P.STATUS_ARMED and not t.status & P.STATUS_WATCHDOG and t.duty_left == 0.0
 
 
+def r_arm_without_enable(robot):
+    """Rule 3: “A COMMAND without ENABLE stops the wheels and disarms, whatever its ARM
+    bit: ENABLE is read first, so ARM without ENABLE is a stop. It leaves WATCHDOG as it
+    was (only an arming clears it).”"""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ARM, 1)  # to a disarmed robot: it stays so
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert not t.status & P.STATUS_ARMED and t.last_command_seq == 1 and t.duty_left == 0.0
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 2)
+    robot.step(EVERY * 2)
+    assert telemetry(robot)[-1].status & P.STATUS_ARMED
+    _cmd(robot, 3.0, 3.0, P.ARM, 3)  # to an armed robot: a stop
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert not t.status & P.STATUS_ARMED and t.duty_left == 0.0 and t.duty_right == 0.0
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 4)
+    robot.step(60)  # the watchdog trips
+    _cmd(robot, 3.0, 3.0, P.ARM, 5)
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert not t.status & P.STATUS_ARMED and t.status & P.STATUS_WATCHDOG
+
+
+def r_enable_only_to_a_disarmed_robot_is_applied(robot):
+    """Rule 1: “So an ENABLE-only COMMAND to a disarmed robot is applied: it moves
+    last_command_seq and its setpoints wait, but the robot stays disarmed.”"""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ENABLE, 10)
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert t.last_command_seq == 10 and t.stale_commands == 0 and not t.status & P.STATUS_ARMED
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 10)  # the same seq again: stale, so 10 was applied
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert t.stale_commands == 1 and not t.status & P.STATUS_ARMED
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 11)
+    robot.step(EVERY * 2)
+    assert telemetry(robot)[-1].status & P.STATUS_ARMED
+
+
 def r_range(robot):
-    """Rule 4: “A setpoint that is not finite is applied as 0. One beyond the wheel's
-    limit (9.9 rad/s here) is clamped. Either sets COMMAND_REJECTED in the next TELEMETRY.”"""
+    """Rule 4: “A setpoint that is not finite is applied as 0, and so is the other
+    setpoint of the same COMMAND ... One beyond the wheel's limit (INFO's
+    wheel_limit_rad_s, 9.9 rad/s here) is clamped to it. Either sets COMMAND_REJECTED
+    in the next TELEMETRY.”"""
     hello(robot)
     _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 1)
     robot.step(EVERY)
@@ -386,10 +466,12 @@ def r_robot_to_host_types_are_ignored(robot):
     assert all(isinstance(f.message, P.Telemetry) for f in tel) and tel[-1].message.crc_failures == before
 
 
-RULES = [r_frames_before_hello_none, r_hello_info, r_streaming_every_n_ticks_with_the_ticks_time,
+RULES = [r_frames_before_hello_none, r_hello_info, r_hello_hash_not_checked,
+         r_last_command_seq_zero_before_any_command, r_streaming_every_n_ticks_with_the_ticks_time,
          r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
          r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
-         r_hello_resets_the_window, r_watchdog, r_stale_does_not_feed_the_watchdog, r_latch, r_range, r_set_gains,
+         r_hello_resets_the_window, r_watchdog, r_watchdog_only_while_armed, r_stale_does_not_feed_the_watchdog,
+         r_latch, r_arm_without_enable, r_enable_only_to_a_disarmed_robot_is_applied, r_range, r_set_gains,
          r_robot_to_host_types_are_ignored]
 
 #: where hil/emulator.py departs from the document, as found by these checks
