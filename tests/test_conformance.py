@@ -509,3 +509,19 @@ def test_every_rule_quotes_the_document():
             plain = " ".join(q.replace("...", "\0").split())
             assert all(part.strip() in doc for part in plain.split("\0")), (rule.__name__, q)
 
+
+
+def test_the_emulators_info_is_the_documents_example_byte_for_byte():
+    """docs/protocol.md's INFO example is what the emulator (firmware 0.5.0, the model's
+    defaults) sends, wheel limit and supply included."""
+    from helpers import _parse_doc_examples
+
+    (wire,) = [w for name, _kv, _body, w in _parse_doc_examples() if name == "INFO"]
+    robot = PyRobot()
+    try:
+        robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+        robot.step()
+        got = robot.received()
+    finally:
+        robot.close()
+    assert got.startswith(wire), (got.hex(" "), wire.hex(" "))
