@@ -325,7 +325,7 @@ class HostCore:
                 "encoder_divergence_max_counts": float(np.nanmax(np.abs(
                     np.concatenate([self.log["div_cL"][:n], self.log["div_cR"][:n]])))),
             }
-        return Result(self.scenario, self.log, metrics, wall_time_s)
+        return Result(self.scenario, self.log, metrics, wall_time_s, self.record)
 
 
 @dataclass

@@ -190,13 +190,17 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
     from .outputs import metrics_json, write_outputs
 
     written = []
+    rec = result.record
     if o.out is not None:
-        write_outputs(o.out, result.metrics, result.log, rows)
+        write_outputs(o.out, result.metrics, result.log, rows,
+                      chunks=rec.chunks() if rec is not None and rec.on_disk else None)
         written += [o.out / "metrics.json", o.out / "timeseries.csv"]
     if o.plot is not None:
         from .plot import save_summary_png
 
-        written.append(save_summary_png(result.log, rows, result.metrics, scenario, o.plot))
+        # a long run's figure draws every k-th row, read a chunk at a time
+        log, n = rec.thinned() if rec is not None else (result.log, rows)
+        written.append(save_summary_png(log, n, result.metrics, scenario, o.plot))
     if o.sink is not None and o.sink.rrd_path is not None:
         written.append(o.sink.rrd_path)
     if args.json:

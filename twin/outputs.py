@@ -70,14 +70,16 @@ def prepare_out_dir(out: str | Path) -> Path:
     return path
 
 
-def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndarray], rows: int) -> None:
-    """metrics.json and timeseries.csv (header row, one row per control period)."""
+def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndarray], rows: int, *,
+                  chunks=None) -> None:
+    """metrics.json and timeseries.csv (header row, one row per control period).
+    `chunks` (a RunRecord's `chunks()`) writes a long run's rows a chunk at a time."""
     cols = list(log)
-    table = np.column_stack([log[c][:rows] for c in cols])
 
     def write_csv(f) -> None:
         f.write(",".join(cols) + "\n")
-        np.savetxt(f, table, delimiter=",", fmt="%.9g")
+        for lo, hi in chunks if chunks is not None else [(0, rows)]:
+            np.savetxt(f, np.column_stack([log[c][lo:hi] for c in cols]), delimiter=",", fmt="%.9g")
 
     atomic_write(out_dir / "timeseries.csv", write_csv)
     atomic_write(out_dir / "metrics.json", lambda f: f.write(metrics_json(metrics) + "\n"))

@@ -17,15 +17,28 @@ data whose bodies show the robot. There are no stand-ins: every producer fills o
 
 from __future__ import annotations
 
+import mmap
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from .errors import ScenarioError
+
 if TYPE_CHECKING:
     import mujoco
 
     from .scenario import Scenario
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    raise AssertionError
 
 
 class Record(NamedTuple):
@@ -72,6 +85,12 @@ class Record(NamedTuple):
 #: the timeseries columns, in row order
 COLUMNS: tuple[str, ...] = Record._fields
 
+#: the most rows a run's table holds in RAM (20 MB of the sim's 38 columns, 11 min at
+#: 100 Hz); a longer run's table is a memory map of an unlinked temporary file, whose
+#: pages the run releases behind it as it goes (`RunRecord.release`), so that its memory
+#: does not grow with its duration: a 24-hour run's 2.6 GB table lives on disk
+RAM_ROWS = 1 << 16
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -113,7 +132,66 @@ class RunRecord:
 
     @classmethod
     def empty(cls, scenario: Scenario, capacity: int, *, columns: tuple[str, ...] = COLUMNS, **kw: Any) -> RunRecord:
-        return cls(scenario, columns, np.full((capacity, len(columns)), np.nan), **kw)
+        if capacity <= RAM_ROWS:
+            return cls(scenario, columns, np.full((capacity, len(columns)), np.nan), **kw)
+        # unlinked at once: the space goes back to the disk with the process, however it
+        # ends. Not filled with NaN (that would write all of it now): every row is
+        # written whole before `rows` counts it
+        need = capacity * len(columns) * 8
+        free = shutil.disk_usage(tempfile.gettempdir()).free
+        if need > free:
+            raise ScenarioError(f"a run of {capacity:,} rows needs {_size(need)} of disk for its table; "
+                                f"{tempfile.gettempdir()} has {_size(free)} free", arg="duration_s")
+        f = tempfile.TemporaryFile(prefix="twin-run-")
+        f.truncate(need)
+        table = np.memmap(f, dtype=np.float64, mode="r+", shape=(capacity, len(columns)))
+        f.close()  # the map keeps its own reference to the file
+        return cls(scenario, columns, table, **kw)
+
+    @property
+    def on_disk(self) -> bool:
+        """The table is a memory map (a run longer than RAM_ROWS)."""
+        return isinstance(self.table, np.memmap)
+
+    def release(self, lo: int, hi: int) -> None:
+        """Let rows [lo, hi) of a memory-mapped table leave RAM (they stay on disk, and
+        come back if read). Nothing for a table in RAM."""
+        mm = getattr(self.table, "_mmap", None)
+        if mm is None or hi <= lo:
+            return
+        row = self.table.shape[1] * self.table.itemsize
+        a = lo * row // mmap.PAGESIZE * mmap.PAGESIZE
+        b = hi * row // mmap.PAGESIZE * mmap.PAGESIZE
+        if b > a:
+            mm.madvise(mmap.MADV_DONTNEED, a, b - a)
+
+    def chunks(self, size: int = RAM_ROWS // 4):
+        """(lo, hi) over the recorded rows, releasing each chunk's pages once the caller
+        has done with it: how a long run is read (metrics, CSV, figure) in bounded memory.
+        One chunk for a table in RAM."""
+        n = self.rows
+        if not self.on_disk:
+            yield 0, n
+            return
+        for lo in range(0, n, size):
+            hi = min(lo + size, n)
+            yield lo, hi
+            self.release(lo, hi)
+
+    def thinned(self, max_rows: int = 200_000) -> tuple[dict[str, np.ndarray], int]:
+        """Every k-th row of the log (k so that at most `max_rows` remain, 1 for a short
+        run), as arrays in RAM: what a figure of a long run draws."""
+        n = self.rows
+        k = max(1, -(-n // max_rows))
+        if k == 1 and not self.on_disk:
+            return self.log, n
+        parts: dict[str, list[np.ndarray]] = {c: [] for c in self.columns}
+        for lo, hi in self.chunks():
+            start = lo + (-lo) % k
+            for c in self.columns:
+                parts[c].append(np.array(self.log[c][start:hi:k]))
+        out = {c: np.concatenate(v) if v else np.empty(0) for c, v in parts.items()}
+        return out, len(out[self.columns[0]])
 
     def append(self, row: tuple) -> None:
         self.table[self.rows] = row
