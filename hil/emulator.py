@@ -27,7 +27,15 @@ in the manner of pyserial's spy:// handler): drop and corrupt (fractions of fram
 each way, seeded), latency and jitter, and silence, close and garbage some seconds after
 the robot was first armed (the run's own clock, like the scenario's disturbances). The
 emulator's framing and firmware never see them; what was injected is counted in
-`injected`, frame by frame.
+`injected`, frame by frame. Two faults are the robot's own, not the line's, on the same
+clock: `reboot_at_s` (the firmware restarts: its clock and encoder counters from 0,
+disarmed, silent until a HELLO, while the robot stays where it is) and `clock_jump_at_s`
+(its clock jumps by `clock_jump_s`, forward or back, and runs on from there).
+
+A frame the port refuses (its buffer full: nobody reads) is an overrun, reported in
+TELEMETRY, while a host is there; when the host has said nothing for a watchdog period
+(it closed the port, or never opened it) it is counted apart, in
+`injected.unread_while_no_host`: telemetry nobody was listening for is not lost to anyone.
 """
 
 from __future__ import annotations
@@ -144,6 +152,9 @@ class EmulatorOptions:
     silent_at_s: float | None = None
     close_at_s: float | None = None
     garbage_at_s: float | None = None  # from then on, random bytes instead of frames
+    reboot_at_s: float | None = None  # the firmware restarts (clock and counters from 0), once
+    clock_jump_at_s: float | None = None  # the robot's clock jumps by clock_jump_s, once
+    clock_jump_s: float = 0.0
     seed: int = 0
 
 
@@ -198,6 +209,11 @@ class Emulator:
         self._stop = False
         self.t = 0.0
         self.port_gone_at: float | None = None
+        #: the robot's clock is the run's plus this (a reboot or a clock jump moves it)
+        self.clock_offset_s = 0.0
+        self._count_base = (0, 0)  # the plant's counts at a reboot: the counters restart there
+        self._rebooted = self._jumped = False
+        self._last_rx_t: float | None = None  # when the host last said anything
         self.plant.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
 
     # the loop --------------------------------------------------------------------------
@@ -230,6 +246,7 @@ class Emulator:
                 break
             self.plant.tick(t)
             self._log_transitions(t)
+            self._robot_faults(t)
             if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
                 self._send_telemetry(t)
             self._flush_delayed()
@@ -264,6 +281,35 @@ class Emulator:
                 why = "disarmed by the host"
             print(f"emulator: t={t:.3f} s {why}", file=sys.stderr, flush=True)
 
+    def _robot_faults(self, t: float) -> None:
+        """A reboot or a clock jump, when its time since the first arming has come."""
+        opt, since = self.options, self._armed_for_s()
+        if since is None:
+            return
+        if opt.reboot_at_s is not None and not self._rebooted and since >= opt.reboot_at_s:
+            self._rebooted = True
+            fw = self.firmware
+            # the encoders' hardware counters restart with the chip; the wheels are where they were
+            self._count_base = (fw.counts[0], fw.counts[1])  # the firmware holds the plant's own counts
+            fw.reset()
+            self.clock_offset_s = -t
+            self.streaming = False  # a fresh firmware streams from the first HELLO
+            self.last_cmd_seq = None
+            self.counters = _Counters()
+            self.seq = P.SeqCounter()
+            self.decoder = P.Decoder()
+            self._was_armed = False
+            print(f"emulator: t={t:.3f} s rebooted: clock and encoder counters restart at 0", file=sys.stderr,
+                  flush=True)
+        if opt.clock_jump_at_s is not None and not self._jumped and since >= opt.clock_jump_at_s:
+            self._jumped = True
+            self.clock_offset_s += opt.clock_jump_s
+            print(f"emulator: t={t:.3f} s the clock jumps by {opt.clock_jump_s:+g} s", file=sys.stderr, flush=True)
+
+    def robot_time_us(self, t: float) -> int:
+        """The robot's clock at run time t, in whole us (never below 0: a u64 on the wire)."""
+        return max(0, round((t + self.clock_offset_s) * 1e6))
+
     # input ---------------------------------------------------------------------------
 
     def _service_port(self, t: float) -> None:
@@ -295,6 +341,7 @@ class Emulator:
 
     def _handle(self, frame: P.Frame, t: float) -> None:
         self.rx_seq.saw(frame.seq)
+        self._last_rx_t = t
         m = frame.message
         if isinstance(m, P.Hello):
             self.streaming = True
@@ -331,7 +378,7 @@ class Emulator:
             self._send(P.GainsAck(acked_seq=frame.seq, result=P.GAINS_OK if ok else P.GAINS_REJECTED,
                                   kp=c.kp, ki=c.ki, kd=c.kd))
         elif isinstance(m, P.Ping):
-            self._send(P.Pong(token=m.token, robot_time_us=round(t * 1e6)))
+            self._send(P.Pong(token=m.token, robot_time_us=self.robot_time_us(t)))
 
     # output --------------------------------------------------------------------------
 
@@ -351,10 +398,23 @@ class Emulator:
             self._lost(self.t)
             return
         if not ok:
-            self._overrun(1)
+            self._refused(1)
+
+    def host_present(self) -> bool:
+        """Whether a host is there to read: it said something within a watchdog period,
+        the firmware's own measure of a host gone quiet."""
+        last = self._last_rx_t
+        return last is not None and self.t - last <= self.firmware.config.watchdog_s
+
+    def _refused(self, n: int) -> None:
+        """n frames the port's full buffer refused: overruns if a host is there, else unread."""
+        if self.host_present():
+            self._overrun(n)
+        else:
+            self.port.injected.unread_while_no_host += n
 
     def _overrun(self, n: int) -> None:
-        """n frames the port's full buffer refused (nobody reading): TELEMETRY's overruns."""
+        """n frames lost while a host was there to read them: TELEMETRY's overruns."""
         self.counters.overruns += n
         self.port.injected.overruns += n
 
@@ -363,7 +423,8 @@ class Emulator:
         status = wire_status(fw) | (P.STATUS_COMMAND_REJECTED if c.rejected else 0)
         c.rejected = False
         msg = P.Telemetry(
-            robot_time_us=round(t * 1e6), counts_left=_i32(fw.counts[0]), counts_right=_i32(fw.counts[1]),
+            robot_time_us=self.robot_time_us(t), counts_left=_i32(fw.counts[0] - self._count_base[0]),
+            counts_right=_i32(fw.counts[1] - self._count_base[1]),
             w_left=fw.measured_rad_s[0], w_right=fw.measured_rad_s[1], duty_left=fw.duty[0], duty_right=fw.duty[1],
             last_command_seq=self.last_cmd_seq or 0, status=status, crc_failures=c.crc_failures & 0xFFFF,
             overruns=c.overruns & 0xFFFF, stale_commands=c.stale & 0xFFFF,
@@ -379,7 +440,7 @@ class Emulator:
                 self._lost(self.t)
                 return
             if lost:
-                self._overrun(lost)
+                self._refused(lost)
 
 
 def wire_status(fw) -> int:

@@ -62,7 +62,8 @@ class Injected:
     frames_sent: int = 0
     dropped: int = 0
     corrupted: int = 0
-    overruns: int = 0
+    overruns: int = 0  # frames a full buffer refused while a host was there (TELEMETRY's count)
+    unread_while_no_host: int = 0  # frames a full buffer refused with no host there to read
     dropped_out_seqs: list[int] = field(default_factory=list)
     corrupted_out_seqs: list[int] = field(default_factory=list)
     frames_in: int = 0

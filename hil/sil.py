@@ -28,6 +28,7 @@ from dataclasses import replace
 
 from cobs import cobs
 
+from twin.errors import ScenarioError
 from twin.plant import Plant
 from twin.scenario import Scenario
 
@@ -55,6 +56,11 @@ class SilEmulator(Emulator):
 
     def __init__(self, scenario: Scenario, options: EmulatorOptions, *, port: RawPort | None = None) -> None:
         load_library()  # no compiler: one line, and no port opened for nothing
+        for name in ("reboot_at_s", "clock_jump_at_s"):
+            if getattr(options, name) is not None:
+                # the C core keeps its own clock and counters, which this relay cannot restart
+                raise ScenarioError(f"--{name.removesuffix('_s').replace('_', '-')} is a fault of the Python "
+                                    "firmware's emulator; the C firmware has no such fault")
         super().__init__(scenario, options, port=port)
         sc = scenario
         self.firmware = _BoardFirmware(self.firmware.config, telemetry_rate_hz=self.telemetry_rate_hz,
