@@ -98,6 +98,13 @@ def _add_emulator_args(p: argparse.ArgumentParser, *, for_host: bool) -> None:
     g.add_argument("--silent-at", type=float, metavar="S", help="stop all output S seconds after the first arming")
     g.add_argument("--close-at", type=float, metavar="S",
                    help="close the port and exit S seconds after the first arming")
+    g.add_argument("--reboot-at", type=float, metavar="S",
+                   help="the robot reboots S seconds after the first arming: its clock and encoder counters "
+                        "restart at 0, and it is silent until a HELLO")
+    g.add_argument("--clock-jump-at", type=float, metavar="S",
+                   help="the robot's clock jumps by --clock-jump-s, S seconds after the first arming")
+    g.add_argument("--clock-jump-s", type=float, default=100.0, metavar="D",
+                   help="how far the clock jumps with --clock-jump-at, forward or (negative) back (default 100)")
     g.add_argument("--seed", type=int, default=0, help="seed of the injected faults")
     g.add_argument("--firmware", choices=FIRMWARE_CHOICES, default=None,
                    help="the robot's firmware: dspic (the paper's, in Python), c (the C reference firmware, "
@@ -196,7 +203,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                            watchdog_s=args.watchdog_ms / 1e3 if args.watchdog_ms else None, duration_s=args.duration,
                            drop=args.drop, corrupt=args.corrupt, latency_ms=args.latency_ms,
                            jitter_ms=args.jitter_ms, silent_at_s=args.silent_at, close_at_s=args.close_at,
-                           garbage_at_s=args.garbage_at, seed=args.seed)
+                           garbage_at_s=args.garbage_at, reboot_at_s=args.reboot_at,
+                           clock_jump_at_s=args.clock_jump_at, clock_jump_s=args.clock_jump_s, seed=args.seed)
     if _firmware_kind(args, scenario) == "c":
         from .sil import SilEmulator as Emulator  # the C core in place of the Python firmware
     try:
@@ -253,7 +261,10 @@ def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     for s in args.set:
         cmd += ["--set", s]
     cmd.append("--json")  # its report of what it injected, for the summary
-    for name in ("telemetry_rate", "firmware_rate", "silent_at", "close_at", "garbage_at"):
+    if args.clock_jump_at is not None:
+        cmd += ["--clock-jump-s", repr(args.clock_jump_s)]
+    for name in ("telemetry_rate", "firmware_rate", "silent_at", "close_at", "garbage_at", "reboot_at",
+                 "clock_jump_at"):
         v = getattr(args, name)
         if v is not None:
             cmd += [f"--{name.replace('_', '-')}", repr(v)]
@@ -332,7 +343,10 @@ def cmd_hil(args: argparse.Namespace) -> int:
                            shadow=not args.no_shadow,
                            meta={"scenario": raw, "excite": {"duration_s": scenario.duration_s,
                                                              "in_place": args.in_place} if args.excite else None})
-        host = Host(scenario, opts, sinks=[o.sink] if o.sink else [], setpoints=setpoints)
+        from .events import EventLines
+
+        # each event a line on stderr as it happens (rate-limited), the totals in the summary
+        host = Host(scenario, opts, sinks=[o.sink] if o.sink else [], setpoints=setpoints, on_event=EventLines())
     except BaseException:
         o.abort()
         _stop_emulator(emu)

@@ -127,11 +127,24 @@ class RobotSample(NamedTuple):
     duty_right: float = NAN
     status: int = 0
     armed: bool = True
+    seq: int | None = None  # the frame's sequence number (None: a dialect without one)
+    command_seq: int | None = None  # the last COMMAND the robot reports applying
 
     @classmethod
-    def from_telemetry(cls, tel: P.Telemetry) -> RobotSample:
+    def from_telemetry(cls, tel: P.Telemetry, seq: int | None = None) -> RobotSample:
         return cls(tel.robot_time_us * 1e-6, tel.counts_left, tel.counts_right, tel.w_left, tel.w_right,
-                   tel.duty_left, tel.duty_right, tel.status, bool(tel.status & P.STATUS_ARMED))
+                   tel.duty_left, tel.duty_right, tel.status, bool(tel.status & P.STATUS_ARMED), seq,
+                   tel.last_command_seq)
+
+
+def f32_round(x: float) -> float:
+    """A gain as the robot holds it (f32), printed without the float noise of its
+    widening to double: 0.0127, not 0.01269999984651804."""
+    return float(f"{x:.7g}")
+
+
+#: a clock that jumps again within this much reference time of its last jump cannot carry it
+CLOCK_JUMPS_TOO_CLOSE_S = 1.0
 
 
 class HostCore:
@@ -180,9 +193,22 @@ class HostCore:
             shadow_data=self.shadow.data if self.shadow else None,
             timelines=(("robot_time", "robot_time_s", "duration"), ("wall_time", "wall_time_s", "timestamp")),
             source=source)
+        self.record.gains.update({k: f32_round(v) for k, v in self.record.gains.items()})
         self.log = self.record.log
         self.t0_s: float | None = None
         self._last: RobotSample | None = None
+        self._last_host_s = 0.0
+        self._host_t0_s = 0.0
+        self._t_last = 0.0
+        self._across_gap = False
+        self._last_jump_t: float | None = None
+        #: what happened to the robot's clock, for the host to report: dicts of kind, text, times
+        self.clock_events: list[dict[str, Any]] = []
+        #: why the run cannot go on (a clock that keeps jumping), or None
+        self.failure: str | None = None
+        #: the COMMANDs on the wire, by sequence number: (w_left, w_right), for the shadow
+        self._sent: dict[int, tuple[float, float]] = {}
+        self._shadow_seq: int | None = None
         self.state: ControlState | None = None
         q = self.robot
         self._q0 = q.chassis_qpos
@@ -195,11 +221,29 @@ class HostCore:
     def set_gains(self, **gains: float) -> None:
         """The robot acknowledged new gains (by name: kp, ki, kd, and ko for an integer
         firmware): the record and the shadow's firmware take them."""
-        self.record.gains.update(gains)
+        self.record.gains.update({k: f32_round(v) for k, v in gains.items()})
         if self.shadow is not None:
             self.shadow.firmware.set_gains(**gains)
 
-    def on_frame(self, message: P.Message, *, host_time_s: float) -> tuple[float, float] | object | None:
+    def on_sent(self, message: P.Message, seq: int) -> None:
+        """A frame the host put on the wire (live, or read back from a session): the
+        COMMANDs, by sequence number, are how the shadow learns which setpoint the robot
+        reports applying; a HELLO starts the robot's numbering afresh."""
+        if isinstance(message, P.Hello):
+            self._sent.clear()
+            self._shadow_seq = None
+        elif isinstance(message, P.Command):
+            self._sent[seq] = (message.w_left, message.w_right) if message.flags & P.ENABLE else (0.0, 0.0)
+            if len(self._sent) > 512:  # a robot reports within a few periods; keep a few seconds
+                del self._sent[next(iter(self._sent))]
+
+    def new_link(self) -> None:
+        """The link was restored (a reconnect): the next frame's sequence number says
+        nothing of the last one's, so its clock is checked against the host's."""
+        self._across_gap = True
+
+    def on_frame(self, message: P.Message, *, host_time_s: float,
+                 seq: int | None = None) -> tuple[float, float] | object | None:
         """The one per-frame function of the live host and of replay: GAINS_ACK updates the
         gains, TELEMETRY runs the step; what to send back (or None, or FINISHED) is
         returned. Other messages are the link's business. `publish` then shows the new
@@ -209,7 +253,7 @@ class HostCore:
             return None
         if not isinstance(message, P.Telemetry):
             return None
-        return self.on_telemetry(message, host_time_s=host_time_s)
+        return self.on_telemetry(message, host_time_s=host_time_s, seq=seq)
 
     def publish(self, sinks) -> None:
         for s in sinks:
@@ -219,8 +263,9 @@ class HostCore:
     def started(self) -> bool:
         return self.t0_s is not None
 
-    def on_telemetry(self, tel: P.Telemetry, *, host_time_s: float) -> tuple[float, float] | object | None:
-        return self.on_sample(RobotSample.from_telemetry(tel), host_time_s=host_time_s)
+    def on_telemetry(self, tel: P.Telemetry, *, host_time_s: float,
+                     seq: int | None = None) -> tuple[float, float] | object | None:
+        return self.on_sample(RobotSample.from_telemetry(tel, seq), host_time_s=host_time_s)
 
     def on_sample(self, smp: RobotSample, *, host_time_s: float) -> tuple[float, float] | object | None:
         """One period: (w_left, w_right) to send, None before the run starts, or FINISHED."""
@@ -232,12 +277,18 @@ class HostCore:
             self.state = ControlState.start(sc.x0_m, sc.y0_m, sc.theta0_rad,
                                             counts=(smp.counts_left, smp.counts_right))
             self._last = smp
+            self._host_t0_s = self._last_host_s = host_time_s
             # the robot's counters need not start at 0 (nor the shadow's): compare travel
             self._count0 = (0.0, 0.0)
             if self.shadow is not None:
                 c = self.shadow.firmware.counts
                 self._count0 = (float(count_delta(c[0], smp.counts_left)), float(count_delta(c[1], smp.counts_right)))
+        elif not self._clock_ok(smp, host_time_s):
+            return self.FINISHED
+        self._across_gap = False
+        self._last_host_s = host_time_s
         t = smp.time_s - self.t0_s
+        self._t_last = t
         if t > self.duration_s + 0.5 / self.control_rate_hz or run.rows >= len(run.table):
             return self.FINISHED
         k = 2.0 * math.pi / self.cpr
@@ -260,7 +311,7 @@ class HostCore:
             wl, wr = self.setpoints(t)
             rec = rec._replace(wL_cmd=wl, wR_cmd=wr)
         self._mirror(rec.x, rec.y, rec.theta, smp.counts_left * k, smp.counts_right * k)
-        sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd)
+        sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd, smp.command_seq)
         dcl = count_delta(scl, smp.counts_left) if scl is not None else math.nan
         dcr = count_delta(scr, smp.counts_right) if scr is not None else math.nan
         extra = HilExtra(smp.time_s, self.wall_t0 + host_time_s, float(smp.status),
@@ -268,6 +319,61 @@ class HostCore:
                          float(dcl) - self._count0[0], float(dcr) - self._count0[1])
         run.append((*rec, *extra))
         return rec.wL_cmd, rec.wR_cmd
+
+    def _clock_ok(self, smp: RobotSample, host_time_s: float) -> bool:
+        """Whether the robot's clock runs on from the last frame; if it does not (it went
+        back, as after a reboot, or jumped), the reference time goes on from where it was
+        and the jump is noted in `clock_events`. False when that cannot be done: the clock
+        jumped again within `CLOCK_JUMPS_TOO_CLOSE_S` (the reason in `failure`)."""
+        last = self._last
+        if smp.seq is None:
+            return True  # a dialect whose time is the host's own: it cannot jump
+        period = 1.0 / self.control_rate_hz
+        advance = smp.time_s - last.time_s
+        host_dt = host_time_s - self._last_host_s
+        # the robot's clock against the host's, over the run so far (an emulator at --speed
+        # N runs N times faster); unknown until the run has lasted a little
+        span = self._last_host_s - self._host_t0_s
+        rate = self._t_last / span if span > 0.2 and self._t_last > 0 else None
+        if self._across_gap:
+            # a new link: only the host's clock says how long the gap was
+            expected = rate * host_dt if rate is not None else None
+            jumped = advance <= 0 or (expected is not None and abs(advance - expected) > max(10 * period,
+                                                                                             0.5 * expected))
+            step = expected if expected is not None else period
+        else:
+            # one link: the robot numbers every frame, so its clock can have advanced by at
+            # most one telemetry period a frame (a frame lost on the way is a number skipped)
+            frames = (smp.seq - last.seq) % 65536 or 1
+            jumped = advance <= 0 or advance > 1.5 * frames * period + period
+            step = min(frames, 100) * period
+        if not jumped:
+            return True
+        t_new = self._t_last + step
+        how = (f"went back from {last.time_s:.3f} s to {smp.time_s:.3f} s (a reboot?)" if advance <= 0
+               else f"jumped by {advance:+.3f} s where {step:.3f} s was due")
+        if self._last_jump_t is not None and t_new - self._last_jump_t < CLOCK_JUMPS_TOO_CLOSE_S:
+            self.failure = (f"the robot's clock {how}, {t_new - self._last_jump_t:.2f} s after its last jump: "
+                            f"a clock that keeps jumping cannot time the reference")
+            return False
+        self._last_jump_t = t_new
+        self.t0_s = smp.time_s - t_new
+        # a clock that went back (or ran on less than the gap took) restarted, and the
+        # firmware's counters with it: odometry goes on from where it was, losing only what
+        # the wheels turned between the two frames (little: the robot brakes when it loses
+        # its host, and a fresh firmware starts disarmed)
+        dl = count_delta(smp.counts_left, self.state.counts_left)
+        dr = count_delta(smp.counts_right, self.state.counts_right)
+        rebased = advance < step
+        if rebased:
+            self.state = self.state._replace(counts_left=smp.counts_left, counts_right=smp.counts_right)
+            self._count0 = (self._count0[0] - dl, self._count0[1] - dr)
+        self._last = smp
+        self.clock_events.append({
+            "kind": "clock_jump", "robot_time_s": smp.time_s, "previous_robot_time_s": last.time_s,
+            "text": f"the robot's clock {how}; the reference time goes on from {t_new:.2f} s"
+                    + ("; its encoder counters restarted, odometry goes on from the last pose" if rebased else "")})
+        return True
 
     def _mirror(self, x: float, y: float, theta: float, ql: float, qr: float) -> None:
         qp = self.data.qpos
@@ -277,14 +383,26 @@ class HostCore:
         qp[self._ql], qp[self._qr] = ql, qr
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _advance_shadow(self, t: float, wl: float, wr: float) -> tuple:
-        """Step the shadow to the robot's sample at t, then give it the new setpoints as
-        the robot gets them: its tick at t ran with the old ones (the TELEMETRY of t goes
-        out after that tick), and a COMMAND answering it takes effect from the next."""
+    def _advance_shadow(self, t: float, wl: float, wr: float, command_seq: int | None = None) -> tuple:
+        """Step the shadow to the robot's sample at t, its setpoints changing at the tick the
+        robot's did. TELEMETRY says which COMMAND the robot last applied
+        (`last_command_seq`), once a telemetry period: a COMMAND first reported by the frame
+        of t was applied at one of the ticks since the last frame, and the shadow applies it
+        at the first of them, where a COMMAND on time lands (the robot's tick at t ran after
+        the frame before it was answered). So a COMMAND late by a period or more, or lost,
+        is late or lost in the shadow too; one late by less than a period (with two firmware
+        ticks a telemetry period, by one tick) cannot be told from one on time.
+        Without that word (a passive host, a dialect with no sequence numbers) a setpoint
+        takes effect at the tick after the TELEMETRY it answers."""
         sh = self.shadow
         if sh is None:
             return (*(math.nan,) * 5, None, None)
         dt = sh.firmware_period_s
+        fw = sh.firmware
+        aligned = command_seq is not None and self.start_on_armed
+        if aligned and command_seq != self._shadow_seq and command_seq in self._sent:
+            self._shadow_seq = command_seq
+            fw.command(*self._sent[command_seq], now_s=self._shadow_ticks * dt)
         while self._shadow_ticks * dt < t - 1e-9:
             sh.tick()
             self._shadow_ticks += 1
@@ -292,10 +410,10 @@ class HostCore:
         if self._shadow_ticks * dt < t + 1e-9:  # the robot's tick at t
             sh.tick()
             self._shadow_ticks += 1
-        fw = sh.firmware
         swl, swr = fw.measured_rad_s  # from that tick's sample, as the TELEMETRY's
         scl, scr = fw.counts
-        fw.command(wl, wr, now_s=t)
+        if not aligned:
+            fw.command(wl, wr, now_s=t)
         return sx, sy, sth, swl, swr, scl, scr
 
     def result(self, *, wall_time_s: float) -> Result:
@@ -348,10 +466,14 @@ class HostOptions:
 
 
 class Host:
-    def __init__(self, scenario: Scenario, options: HostOptions, *, sinks=(), setpoints: Any = None) -> None:
+    def __init__(self, scenario: Scenario, options: HostOptions, *, sinks=(), setpoints: Any = None,
+                 on_event: Any = None) -> None:
+        """`on_event`: called with each event's dict as it happens (`hil.events.EventLines`
+        prints them), beside the session file, the sinks and the summary."""
         self.scenario = scenario
         self.opt = options
         self.sinks = list(sinks)
+        self.on_event = on_event
         self.setpoints = setpoints
         self.events: list[dict[str, Any]] = []
         self.latency_s: list[float] = []
@@ -370,23 +492,38 @@ class Host:
 
     def _event(self, kind: str, text: str, **extra) -> None:
         t = time.perf_counter()
-        robot_t = None
+        robot_t = run_t = None
         if self.core is not None and self.core.rows:
             robot_t = float(self.core.log["robot_time_s"][self.core.rows - 1])
-        e = {"kind": kind, "text": text, "host_time_s": t - self._perf0, "robot_time_s": robot_t, **extra}
+            run_t = float(self.core.log["t"][self.core.rows - 1])
+        e = {"kind": kind, "text": text, "host_time_s": t - self._perf0, "robot_time_s": robot_t,
+             "run_time_s": run_t, **extra}
         self.events.append(e)
         if self.session is not None:
             self.session.event(t, e)
+        if kind == "gap_end" and self.core is not None:
+            self.core.new_link()  # written under the link's mark: the next frame is the new link's
         for s in self.sinks:  # HIL sinks take events too (twin.sim.Sink plus log_event)
             s.log_event(f"{kind}: {text}")
+        if self.on_event is not None:
+            self.on_event(e)
+
+    def _sent(self, t: float, body: bytes) -> None:
+        """Every frame as it goes out: to the session file, and to the core (the shadow
+        follows the COMMAND the robot reports applying)."""
+        if self.session is not None:
+            self.session.tx(t, body)
+        if self.core is not None:
+            f = P.parse_body(body)
+            if f is not None:
+                self.core.on_sent(f.message, f.seq)
 
     def _open_link(self) -> Link:
-        on_rx = on_tx = None
+        on_rx = None
         if self.session is not None:
             on_rx = lambda t, f: self.session.rx(t, f.body)  # noqa: E731
-            on_tx = self.session.tx
         try:
-            return Link.open(self.opt.port, baudrate=self.opt.baudrate, on_receive=on_rx, on_send=on_tx)
+            return Link.open(self.opt.port, baudrate=self.opt.baudrate, on_receive=on_rx, on_send=self._sent)
         except LinkError as e:
             raise HilInputError(str(e)) from None
 
@@ -499,7 +636,13 @@ class Host:
                 continue
             if isinstance(m, P.Telemetry):
                 self._watch(w, m, t_rx, core)
-            out = core.on_frame(m, host_time_s=t_rx - self._perf0)
+            out = core.on_frame(m, host_time_s=t_rx - self._perf0, seq=frame.seq)
+            while core.clock_events:
+                e = core.clock_events.pop(0)
+                self._event(e.pop("kind"), e.pop("text"), previous_robot_time_s=e["previous_robot_time_s"])
+            if core.failure is not None:
+                self._event("error", core.failure)
+                raise LinkFailure(f"{core.failure} (port {opt.port})")
             if out is HostCore.FINISHED:
                 return
             if out is None:
@@ -539,7 +682,7 @@ class Host:
         if w.last_rx is not None and t_rx - w.last_rx > 3 * w.period_s:
             if not w.late:
                 self.late_warnings += 1
-                self._event("warning", f"telemetry late by {(t_rx - w.last_rx) * 1e3:.1f} ms "
+                self._event("late_telemetry", f"telemetry late by {(t_rx - w.last_rx) * 1e3:.1f} ms "
                                        f"({(t_rx - w.last_rx) / w.period_s:.1f} periods)")
             w.late = True
         else:
@@ -553,7 +696,7 @@ class Host:
                 # our COMMANDs keep reading as old: the robot's window is off (a garbled
                 # frame with a far-ahead seq got through); HELLO resets it
                 self.link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-                self._event("warning", "the robot keeps rejecting commands as stale; sent HELLO")
+                self._event("rehello", "the robot keeps rejecting commands as stale; sent HELLO")
                 w.stale_rising = 0
         else:
             w.stale_rising = 0
@@ -563,8 +706,8 @@ class Host:
             w.arm_pending = False
         elif not opt.passive and core.started and not w.arm_pending:
             w.arm_pending = True
-            self._event("watchdog", "the robot reports itself disarmed"
-                        + (" by its watchdog" if m.status & P.STATUS_WATCHDOG else "") + "; re-arming")
+            self._event("watchdog", "watchdog tripped on the robot; re-arming" if m.status & P.STATUS_WATCHDOG
+                        else "the robot reports itself disarmed; re-arming")
         if not core.started and not opt.passive and time.perf_counter() - w.started > opt.handshake_timeout_s:
             raise LinkFailure(f"the robot on {opt.port} did not arm within {opt.handshake_timeout_s:g} s")
 

@@ -112,15 +112,16 @@ class Link:
         body = frame_body(message, seq)
         wire = encode(message, seq)
         with self._write_lock:
+            # recorded before it goes out: a reply to it is received, and recorded, after
+            # it, so a replay meets the frames in an order the robot's answers can follow
+            if self.on_send is not None:
+                self.on_send(time.perf_counter(), body)
             try:
                 self.port.write(wire)
             except (serial.SerialException, OSError) as e:
                 self.error = self.error or f"write failed: {_reason(e)}"
                 raise LinkError(f"serial port {self.url}: {self.error}") from None
-            t = time.perf_counter()
         self.frames_sent += 1
-        if self.on_send is not None:
-            self.on_send(t, body)
         return seq
 
     # receiving ---------------------------------------------------------------------

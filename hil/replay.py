@@ -48,11 +48,11 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
     frames = []
     info = None
     for kind, t, data in records:
-        if kind == RX:
+        if kind in (RX, TX):
             f = P.parse_body(data)
             if f is None:
                 continue
-            if info is None and isinstance(f.message, P.Info):
+            if kind == RX and info is None and isinstance(f.message, P.Info):
                 info = f.message
             frames.append((kind, t, f))
         elif kind == EVENT:
@@ -80,15 +80,21 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
             what = item.get("kind")
             if what in ("control_start", "gap_end"):
                 in_control = True
+                if what == "gap_end":
+                    core.new_link()
             elif what == "gap_start":
                 in_control = False
             for s in sinks:  # as the live host logged them
                 s.log_event(f"{what}: {item.get('text', '')}")
             continue
         m = item.message
+        if kind == TX:
+            core.on_sent(m, item.seq)  # the COMMANDs the robot will report applying
+            continue
         if not in_control and not isinstance(m, P.GainsAck):
             continue  # gains acknowledged count wherever they came, as they did live
-        out = core.on_frame(m, host_time_s=t)
+        out = core.on_frame(m, host_time_s=t, seq=item.seq)
+        core.clock_events.clear()  # the live host's events are in the file, logged as they come
         if out is HostCore.FINISHED:
             break
         if out is not None:
@@ -142,6 +148,15 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) 
 
 def _finish(core: HostCore, sinks, last_t: float, truncated: bool) -> tuple[HostCore, object, bool]:
     result = core.result(wall_time_s=last_t)
+    m, n = result.metrics, core.rows
+    held = float(core.log["t"][n - 1]) if n else 0.0
+    if held < m["duration_s"] - 1.0 / core.control_rate_hz:
+        # a file cut short holds less than the run was meant to last: say what it holds,
+        # and the speed it was recorded at over that
+        m["duration_s"] = held
+        m["real_time_factor"] = held / last_t if last_t > 0 else None
+    if core.failure is not None:
+        m["ended"] = core.failure
     for s in sinks:
         s.on_finish(core.record, result)
     return core, result, truncated
