@@ -48,11 +48,11 @@ def _csv_column(path: Path, name: str) -> np.ndarray:
 
 
 def test_every_documented_entity_path_is_in_the_recording(recorded):
-    from twin.rerun_log import HIL_ONLY, HOLD_SERIES, SERIES, SHADOW_SERIES, entity_paths, series_path
+    from twin.rerun_log import HIL_ONLY, HIL_POSE_SERIES, HOLD_SERIES, SERIES, SHADOW_SERIES, entity_paths, series_path
 
     ents = recorded["entities"]
     # the hold series only with the steering hold on, the shadow's only in HIL; groups hold no data
-    absent = {series_path(g, leaf) for g, leaf, *_ in (HOLD_SERIES, *SHADOW_SERIES)}
+    absent = {series_path(g, leaf) for g, leaf, *_ in (HOLD_SERIES, *SHADOW_SERIES, *HIL_POSE_SERIES)}
     groups = {g for g, leaf, *_ in SERIES if leaf} | {"world", "robot", "disturbance_markers", *HIL_ONLY}
     for name, path in entity_paths().items():
         if path in absent or name in groups:
@@ -67,7 +67,7 @@ def test_every_documented_entity_path_is_in_the_recording(recorded):
     for name, path in entity_paths().items():
         if not name.startswith("series:"):
             assert any(f"`{path}`" in r for r in rows), f"{path} is not in the README's table"
-    for group, leaf, *_ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES):
+    for group, leaf, *_ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES, *HIL_POSE_SERIES):
         base = series_path(group, "")
         row = next((r for r in rows if r.startswith(f"| `{base}`") or f", `{base}`" in r), None)
         assert row is not None, f"{base} has no row in the README's table"

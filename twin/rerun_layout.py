@@ -96,6 +96,17 @@ SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
     ("current", "right", "current_R", "right current", _ORANGE),
 )
 HOLD_SERIES = ("hold", "", "held", "Omega1 held (paper's steering hold)", _RED)
+#: HIL: the robot's pose is its odometry (the PC knows no other), named so; its motor
+#: currents are measured by no one, so they are not logged at all
+HIL_POSE_SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
+    ("position", "x_odometry", "x_odom", "x (robot A, odometry)", _BLUE),
+    ("position", "y_odometry", "y_odom", "y (robot A, odometry)", _ORANGE),
+    ("heading", "theta_odometry", "theta_odom", "theta (robot A, odometry)", _BLUE),
+)
+_HIL_RENAMED = {("position", "x"): 0, ("position", "y"): 1, ("heading", "theta"): 2}
+#: what a HIL recording logs in place of SERIES: the truth's pose series as odometry, no currents
+HIL_SERIES = tuple(HIL_POSE_SERIES[_HIL_RENAMED[(g, leaf)]] if (g, leaf) in _HIL_RENAMED else (g, leaf, *rest)
+                   for g, leaf, *rest in SERIES if g != "current")
 SHADOW_SERIES: tuple[tuple[str, str, str, str, tuple[int, int, int]], ...] = (
     ("wheel_left", "shadow", "wL_shadow", "left, shadow twin", _GREEN),
     ("wheel_right", "shadow", "wR_shadow", "right, shadow twin", _GREEN),
@@ -113,7 +124,7 @@ def series_path(group: str, leaf: str, paths: EntityPaths = PATHS) -> str:
 def entity_paths(paths: EntityPaths = PATHS) -> dict[str, str]:
     """Name -> entity path for every entity of the recording (scalar series expanded)."""
     out = {f.name: getattr(paths, f.name) for f in fields(paths)}
-    for group, leaf, col, _, _ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES):
+    for group, leaf, col, _, _ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES, *HIL_POSE_SERIES):
         out[f"series:{col}"] = series_path(group, leaf, paths)
     return out
 
@@ -125,10 +136,12 @@ def _history(timeline: str = TIMELINE) -> rrb.VisibleTimeRanges:
 
 
 def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, shadow: bool = False,
-                    timeline: str = TIMELINE, frame_xy: np.ndarray | None = None) -> rrb.Blueprint:
+                    timeline: str = TIMELINE, frame_xy: np.ndarray | None = None,
+                    truth: bool = True) -> rrb.Blueprint:
     """The 3D twin on the left; the paper's panels on the right (Fig. 6 top to bottom:
     pose against the virtual robot, v1 and Omega1, X1..X3 and rho, V and dV/dt; Fig. 3:
-    the wheels), then the motors and the event log.
+    the wheels), then the motors and the event log. `truth=False` (HIL): the pose is
+    the robot's odometry, and no panel waits for motor currents no one measured.
 
     `frame_xy`, shape (N, 2) in m: the floor points the 3D view opens on (the reference
     path and the robot's start). Without it the viewer frames the scene's bounds, which
@@ -160,7 +173,8 @@ def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, 
     if steering_hold:
         omega.append(ts(paths.hold, "steering hold on (1)"))
     figure6 = rrb.Vertical(
-        rrb.Horizontal(ts(paths.position, "position (m), robot A and virtual B"),
+        rrb.Horizontal(ts(paths.position, "position (m), robot A and virtual B" if truth
+                          else "position (m), robot A's odometry and virtual B"),
                        ts(paths.heading, "heading (rad)")),
         rrb.Horizontal(ts(paths.v1, "v1 (m/s), before and after saturation"), *omega),
         rrb.Horizontal(ts(paths.states, "X1, X2, X3 (m, m, rad) and rho (m)"),
@@ -174,7 +188,8 @@ def build_blueprint(paths: EntityPaths = PATHS, *, steering_hold: bool = False, 
         name="Figure 3: wheels",
     )
     motors = rrb.Vertical(
-        ts(paths.duty, "duty (-1..1)"), ts(paths.voltage, "voltage (V)"), ts(paths.current, "current (A)"),
+        ts(paths.duty, "duty (-1..1)"), ts(paths.voltage, "voltage (V)"),
+        *([ts(paths.current, "current (A)")] if truth else []),
         name="motors",
     )
     tabs = [figure6, figure3, motors]

@@ -53,6 +53,8 @@ from .rerun_layout import (  # noqa: F401 - the names callers know this module b
     APPLICATION_ID,
     GRID_PITCH_M,
     HIL_ONLY,
+    HIL_POSE_SERIES,
+    HIL_SERIES,
     HOLD_SERIES,
     PATHS,
     SERIES,
@@ -115,11 +117,14 @@ class RerunSink:
         self._sim = sim
         self._steering_hold = sc.steering_hold
         self._shadow = "wL_shadow" in sim.log and sim.shadow_model is not None
+        # HIL knows the robot's odometry only: no true trail, the pose named as odometry
+        self._truth = sim.truth_known
         #: (timeline, log column, "duration" | "timestamp"): time axes beside sim_time
         self._timelines = tuple(sim.timelines)
         poly, tree = reference_curve(sc.trajectory, sc.duration_s)
         frame = np.vstack([poly, [[sc.x0_m, sc.y0_m]]])
-        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow, frame_xy=frame))
+        rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow, frame_xy=frame,
+                                           truth=self._truth))
         rec.log(p.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for group, leaf, _, name, color in self._series():
             rec.log(series_path(group, leaf, p), rr.SeriesLines(names=name, colors=[color]), static=True)
@@ -158,7 +163,8 @@ class RerunSink:
         self._next_flush = time.perf_counter() + self.flush_interval_s
 
     def _series(self):
-        return SERIES + ((HOLD_SERIES,) if self._steering_hold else ()) + (SHADOW_SERIES if self._shadow else ())
+        return ((SERIES if self._truth else HIL_SERIES) + ((HOLD_SERIES,) if self._steering_hold else ())
+                + (SHADOW_SERIES if self._shadow else ()))
 
     def _index(self, log: dict[str, np.ndarray], rows) -> list:
         index = [rr.TimeColumn(TIMELINE, duration=log["t"][rows])]
@@ -239,8 +245,9 @@ class RerunSink:
                          columns=rr.Arrows3D.columns(origins=b, vectors=heading, colors=colour(_GREEN)))
         rec.send_columns(p.error_rho, indexes=index,
                          columns=rr.Arrows3D.columns(origins=a, vectors=b - a, colors=colour(_RED)))
-        rec.send_columns(p.trail_true, indexes=index,
-                         columns=rr.Points3D.columns(positions=a, colors=colour(_BLUE), radii=np.full(n, 0.004)))
+        if self._truth:
+            rec.send_columns(p.trail_true, indexes=index,
+                             columns=rr.Points3D.columns(positions=a, colors=colour(_BLUE), radii=np.full(n, 0.004)))
         rec.send_columns(p.trail_odometry, indexes=index,
                          columns=rr.Points3D.columns(positions=odo, colors=colour(_ORANGE), radii=np.full(n, 0.003)))
         if self._shadow:
