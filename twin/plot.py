@@ -2,9 +2,10 @@
 
     save_summary_png(result.log, rows, result.metrics, scenario, Path("runs/h.png"))
 
-Four panels: the paths in the plane (reference, true, odometry) on the 0.25 m grid of the
-paper's test surface; the lateral error X2 and the path error; v1 and Omega1 before and
-after saturation; commanded and measured wheel speeds. Matplotlib with the Agg backend
+Four panels: the paths in the plane (reference, true, odometry; for a HIL run, reference,
+odometry and the shadow twin's prediction) on the 0.25 m grid of the paper's test
+surface; the lateral error X2 and the path error; v1 and Omega1 before and after
+saturation; commanded and measured wheel speeds. Matplotlib with the Agg backend
 (no screen needed), imported only when a figure is asked for. The file is written under
 a temporary name and renamed when whole.
 """
@@ -40,6 +41,15 @@ def check_png_path(path: Path) -> Path:
 
 
 def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, Any], scenario, path: Path) -> Path:
+    fig = summary_figure(log, rows, metrics, scenario)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=DPI), binary=True)
+    return path
+
+
+def summary_figure(log: dict[str, np.ndarray], rows: int, metrics: dict[str, Any], scenario):
+    """The figure `save_summary_png` writes, as a matplotlib Figure (Agg)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,7 +67,14 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
 
     ax_xy.plot(c["x_ref"], c["y_ref"], color="tab:green", lw=1.2, label="reference (virtual robot B)")
     ax_xy.plot(c["x_odom"], c["y_odom"], color="tab:orange", lw=0.8, label="robot A, odometry")
-    ax_xy.plot(c["x"], c["y"], color="tab:blue", lw=0.9, ls=(0, (4, 3)), label="robot A, true")
+    # a HIL run (it has the robot's clock) knows only the robot's odometry, which its x, y
+    # repeat: no "true" path to draw; its shadow twin's prediction, when it ran one, is
+    hil = "robot_time_s" in c
+    if not hil:
+        ax_xy.plot(c["x"], c["y"], color="tab:blue", lw=0.9, ls=(0, (4, 3)), label="robot A, true")
+    if hil and "x_shadow" in c and np.isfinite(c["x_shadow"]).any():
+        ax_xy.plot(c["x_shadow"], c["y_shadow"], color="tab:purple", lw=0.9, ls=(0, (4, 3)),
+                   label="shadow twin (predicted)")
     ax_xy.plot(c["x"][:1], c["y"][:1], "ko", ms=4, label="start")
     xs = np.concatenate([c["x"], c["x_ref"]])
     ys = np.concatenate([c["y"], c["y_ref"]])
@@ -144,7 +161,4 @@ def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, A
         for d in scenario.disturbances:
             ax.axvspan(d.start_s, d.end_s, color="tab:red", alpha=0.15, lw=0)
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=DPI), binary=True)
-    return path
+    return fig
