@@ -340,7 +340,8 @@ class HostCore:
             expected = rate * host_dt if rate is not None else None
             jumped = advance <= 0 or (expected is not None and abs(advance - expected) > max(10 * period,
                                                                                              0.5 * expected))
-            step = expected if expected is not None else period
+            # in whole periods: the reference's instants stay on the robot's own grid
+            step = max(1, round(expected / period)) * period if expected is not None else period
         else:
             # one link: the robot numbers every frame, so its clock can have advanced by at
             # most one telemetry period a frame (a frame lost on the way is a number skipped)
