@@ -166,6 +166,15 @@ def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
             return m
 
 
+EVENT_LINE = re.compile(r"^twin hil: (\d+\.\d\d s|before the run,) ")
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr without the HIL event lines (`twin hil: 12.34 s ...`, printed as events happen):
+    what is left is the one line a failure prints."""
+    return [ln for ln in stderr.strip().splitlines() if not EVENT_LINE.match(ln)]
+
+
 def _last_json(capsys) -> str:
     out = capsys.readouterr().out
     start = out.index("{")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import WALL_KEYS, _await, _last_json, _report, _telemetry_after, emulator
+from helpers import WALL_KEYS, _await, _last_json, _report, _telemetry_after, emulator, error_lines
 
 from hil import protocol as P
 from hil.link import Link
@@ -180,7 +180,7 @@ def test_host_exits_with_one_line_when_the_robot_goes_away(tmp_path, fault, word
                             "--record", str(session)], capture_output=True, text=True, timeout=60)
         elapsed = time.monotonic() - t0
     assert r.returncode == 1, r.stderr
-    lines = r.stderr.strip().splitlines()
+    lines = error_lines(r.stderr)  # a late frame before the fault may have its own line
     assert len(lines) == 1 and "Traceback" not in r.stderr and words in lines[0], r.stderr
     assert elapsed < 3.0 / 2 + 5.0  # 1.5 s of wall time to the fault, then detection and exit
     meta, records, truncated = read_session(session)
@@ -266,7 +266,7 @@ def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
 
     live_rrd, again_rrd, session = tmp_path / "live.rrd", tmp_path / "again.rrd", tmp_path / "s.twinsession"
     assert main(["hil", "circle", "--duration", "4", "--speed", "5", "--rrd", str(live_rrd),
-                 "--record", str(session)]) == 0
+                 "--record", str(session), "--out", str(tmp_path / "o")]) == 0
     assert main(["replay", str(session), "--rrd", str(again_rrd)]) == 0
     live, again = read_rrd(live_rrd), read_rrd(again_rrd)
     for path in ("/plots/states/X2", "/plots/wheels/left/measured", "/plots/wheels/left/shadow",
@@ -290,6 +290,16 @@ def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
     assert len(sxyz) == len(xyz) and np.ptp(sxyz[:, 0]) > 0.1
     assert np.max(np.hypot(*(sxyz[:, :2] - xyz[:, :2]).T)) < 0.01
     assert any(p.startswith("/world/shadow/robot/visual_geometries/") for p in live)
+    # HIL knows the robot's odometry, named so; no true trail, no currents no one measured
+    for missing in ("/world/trail/true", "/plots/pose/position/x", "/plots/pose/position/y",
+                    "/plots/pose/heading/theta", "/plots/motors/current/left", "/plots/motors/current/right"):
+        assert missing not in live and missing not in again, missing
+    odo = np.genfromtxt(tmp_path / "o" / "timeseries.csv", delimiter=",", names=True)
+    for leaf, col in (("position/x_odometry", "x_odom"), ("position/y_odometry", "y_odom"),
+                      ("heading/theta_odometry", "theta_odom")):
+        got = np.array([v[0] for v in live[f"/plots/pose/{leaf}"]["columns"]["Scalars:scalars"]])
+        assert np.allclose(got, odo[col]), leaf
+    assert len(live["/world/trail/odometry"]["t"]) > 100 and "/plots/motors/duty/left" in live
 
 
 def test_passive_host_listens_and_sends_nothing(capsys):
@@ -311,6 +321,14 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
     assert main(["replay", str(torn), "--json"]) == 0
     m = json.loads(_last_json(capsys))
     assert m["replay"]["truncated"] is True and m["duration_s"] == 2.0
+    # cut at half way: the replay says how much run the file holds, and the speed over that
+    half = tmp_path / "half.twinsession"
+    half.write_bytes(raw[: len(raw) // 2])
+    assert main(["replay", str(half), "--json", "--out", str(tmp_path / "h")]) == 0
+    m = json.loads(_last_json(capsys))
+    held = np.genfromtxt(tmp_path / "h" / "timeseries.csv", delimiter=",", names=True)["t"][-1]
+    assert m["replay"]["truncated"] is True and 0.5 < m["duration_s"] == held < 1.7
+    assert m["real_time_factor"] == pytest.approx(held / m["wall_time_s"])
     for name, content in (("other.twinsession", b"TWIN-SESSION 9\n" + raw[15:]), ("junk.twinsession", b"hello"),
                           ("empty.twinsession", b"")):
         f = tmp_path / name
@@ -320,3 +338,26 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
         assert len(err) == 1 and str(f) in err[0], err
     assert not (tmp_path / "o" / "metrics.json").exists()
     assert main(["replay", str(tmp_path / "missing.twinsession")]) == 2
+
+
+def test_the_replay_figure_of_a_hil_session_draws_odometry_and_the_shadow(tmp_path):
+    from hil.replay import replay
+    from twin.plot import summary_figure
+
+    session = tmp_path / "s.twinsession"
+    assert main(["hil", "line", "--duration", "2", "--speed", "5", "--record", str(session)]) == 0
+    core, result, _ = replay(session)
+    fig = summary_figure(result.log, core.rows, result.metrics, core.scenario)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "robot A, odometry" in labels and "shadow twin (predicted)" in labels, labels
+    assert not any("true" in lb for lb in labels), labels
+    # and the sim's figure keeps its true path
+    from twin.scenario import load_scenario
+    from twin.sim import Simulation
+
+    sc = load_scenario("line")
+    run = Simulation(sc)
+    res = run.run()
+    sim_labels = [t.get_text() for t in summary_figure(res.log, run.rows, res.metrics, sc).axes[0]
+                  .get_legend().get_texts()]
+    assert "robot A, true" in sim_labels and "shadow twin (predicted)" not in sim_labels

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import TWIN, _finish, _start_emulator, _wait_for_control
+from helpers import TWIN, _finish, _start_emulator, _wait_for_control, error_lines
 
 from hil import protocol as P
 from hil.session import EVENT, RX, read_session
@@ -88,7 +88,7 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
             host.kill()
         _finish(emu)
     assert host.returncode == 1, err
-    lines = err.strip().splitlines()
+    lines = error_lines(err)  # a late frame before the fault may have its own line
     assert len(lines) == 1 and "Traceback" not in err and words in lines[0], err
     took, text = _detection_s(session)
     assert took <= 1.0, (name, took)
@@ -152,7 +152,7 @@ def test_interrupting_a_hil_run_commands_the_robot_to_zero_first(tmp_path, sig, 
             host.kill()
         _, emu_err = _finish(emu)
     assert host.returncode == code, err
-    assert len(err.strip().splitlines()) == 1
+    assert len(error_lines(err)) == 1
     assert "disarmed by the host" in emu_err and "watchdog" not in emu_err, emu_err
     # the last frame the host sent is the stop: COMMAND(0, 0) without ENABLE
     _, records, _ = read_session(session)
