@@ -245,6 +245,15 @@ def wait_link_drained(link: Link) -> None:
     wait_until(lambda: not link.alive, "the link's reader to end after the emulator exited")
 
 
+EVENT_LINE = re.compile(r"^twin hil: (\d+\.\d\d s|before the run,) ")
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr without the HIL event lines (`twin hil: 12.34 s ...`, printed as events happen):
+    what is left is the one line a failure prints."""
+    return [ln for ln in stderr.strip().splitlines() if not EVENT_LINE.match(ln)]
+
+
 def _last_json(capsys) -> str:
     out = capsys.readouterr().out
     start = out.index("{")

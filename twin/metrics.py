@@ -207,8 +207,8 @@ class RunMetrics:
             after = (t >= d.end_s) & (t < nxt)
             self.recovery[i].add(t[after], perr[after])
         lim = run.limits
-        sat = ((np.abs(log["v1_raw"][lo:hi]) > lim.v1_max_m_s) | (np.abs(log["omega1_raw"][lo:hi]) > lim.omega1_max_rad_s)
-               | (log["wheel_scale"][lo:hi] < 1.0))
+        sat = ((np.abs(log["v1_raw"][lo:hi]) > lim.v1_max_m_s)
+               | (np.abs(log["omega1_raw"][lo:hi]) > lim.omega1_max_rad_s) | (log["wheel_scale"][lo:hi] < 1.0))
         self.saturated += int(np.count_nonzero(sat))
         mx = self.maxima
         mx["wheel"].append(np.max(np.abs(np.concatenate([log["wL_true"][lo:hi], log["wR_true"][lo:hi]]))))

@@ -142,10 +142,9 @@ class RunRecord:
         if need > free:
             raise ScenarioError(f"a run of {capacity:,} rows needs {_size(need)} of disk for its table; "
                                 f"{tempfile.gettempdir()} has {_size(free)} free", arg="duration_s")
-        f = tempfile.TemporaryFile(prefix="twin-run-")
-        f.truncate(need)
-        table = np.memmap(f, dtype=np.float64, mode="r+", shape=(capacity, len(columns)))
-        f.close()  # the map keeps its own reference to the file
+        with tempfile.TemporaryFile(prefix="twin-run-") as f:  # the map keeps the file open
+            f.truncate(need)
+            table = np.memmap(f, dtype=np.float64, mode="r+", shape=(capacity, len(columns)))
         return cls(scenario, columns, table, **kw)
 
     @property
