@@ -27,14 +27,17 @@ def _frames(n: int) -> list[bytes]:
 
 
 def _read_all(fd: int, timeout_s: float = 0.5, *, frames: int | None = None) -> bytes:
-    """What arrives within `timeout_s`, or as soon as `frames` delimiters have."""
+    """What arrives within `timeout_s`, or as soon as `frames` whole frames have."""
     os.set_blocking(fd, False)
-    out, deadline = b"", time.monotonic() + timeout_s
-    while time.monotonic() < deadline and (frames is None or out.count(b"\0") < frames):
+    out, deadline, dec, got = b"", time.monotonic() + timeout_s, P.Decoder(), 0
+    while time.monotonic() < deadline and (frames is None or got < frames):
         try:
-            out += os.read(fd, 65536)
+            data = os.read(fd, 65536)
         except BlockingIOError:
             time.sleep(0.01)
+            continue
+        out += data
+        got += len(dec.feed(data))
     return out
 
 
