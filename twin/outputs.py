@@ -1,8 +1,19 @@
 """Writing a run's files: metrics.json and timeseries.csv, each complete or absent.
 
+    out = OutDir.make("runs/h")          # creates runs/ and runs/h if need be
+    try:
+        ...                              # the run
+    except BaseException:
+        out.discard()                    # removes only what make() created, if still empty
+        raise
+    write_outputs(out.path, metrics, log, rows)
+
 Each file is written under a temporary name in the same folder and renamed into place
 when whole (an atomic rename on POSIX), so an interrupted run never leaves a truncated
-file that looks complete.
+file that looks complete. A run that fails leaves no folder behind either: `OutDir`
+remembers which folders it created, and `discard()` removes those of them that are empty
+(`rmdir`, which cannot remove anything else), so a folder the user made, or one that
+holds anything (a partial recording, another run's files), stays.
 """
 
 from __future__ import annotations
@@ -11,6 +22,7 @@ import json
 import math
 import os
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,15 +71,52 @@ def metrics_json(metrics: dict[str, Any]) -> str:
     return json.dumps(_clean(metrics), indent=2, allow_nan=False)
 
 
+@dataclass
+class OutDir:
+    """An output folder, and the folders this run created to make it (deepest last)."""
+
+    path: Path
+    created: list[Path] = field(default_factory=list)
+
+    @classmethod
+    def make(cls, out: str | Path) -> OutDir:
+        path = Path(out)
+        missing = []
+        p = path
+        while not p.exists() and p != p.parent:
+            missing.append(p)
+            p = p.parent
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
+        made = cls(path, missing[::-1])
+        if not os.access(path, os.W_OK):
+            made.discard()
+            raise SinkError(f"output folder {path} is not writable")
+        return made
+
+    def subdir(self, name: str) -> Path:
+        """A folder under this one, removed by `discard()` too if this call made it."""
+        sub = self.path / name
+        if not sub.exists():
+            sub.mkdir()
+            self.created.append(sub)
+        return sub
+
+    def discard(self) -> None:
+        """Remove the folders this run created that hold nothing, deepest first."""
+        for p in sorted(self.created, key=lambda q: len(q.parts), reverse=True):
+            try:
+                p.rmdir()
+            except OSError:  # not empty (or gone): it and its parents are not ours to remove
+                continue
+        self.created.clear()
+
+
 def prepare_out_dir(out: str | Path) -> Path:
-    path = Path(out)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
-    if not os.access(path, os.W_OK):
-        raise SinkError(f"output folder {path} is not writable")
-    return path
+    """The folder, created if need be (callers that clean up after a failure use OutDir)."""
+    return OutDir.make(out).path
 
 
 def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndarray], rows: int) -> None:

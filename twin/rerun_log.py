@@ -102,6 +102,11 @@ class RerunSink:
         self.rec.set_sinks(*sinks)
         self.rec.send_recording_name(recording_name)
 
+    @property
+    def partial_path(self) -> Path | None:
+        """Where the recording is written until it ends well (then it is `rrd_path`)."""
+        return self._partial
+
     # targets ------------------------------------------------------------------------
 
     def _teardown(self) -> None:
