@@ -416,3 +416,39 @@ def resolve_raw(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) 
 
 def load_scenario(name_or_file: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     return from_dict(resolve_raw(name_or_file, overrides))
+
+
+def _starts_given(overrides: list[str] | tuple[str, ...]) -> dict[int, str]:
+    """The disturbances whose start time a `--set` gave: index -> the item as typed."""
+    out = {}
+    for item in overrides:
+        key = item.partition("=")[0].strip().split(".")
+        if len(key) == 3 and key[0] == "disturbances" and key[1].isdigit() and key[2] == "start_s":
+            out[int(key[1])] = item
+    return out
+
+
+def without_late_disturbances(raw: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()
+                              ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The scenario `raw` without the disturbances that start at or after its end, and
+    those left out, as {kind, start_s, end_s}.
+
+    A run that ends first cannot show them, so it goes on without them and says so: the
+    scenario's own disturbances are left out when a shorter run is asked for (the
+    Lissajous's block at 70 s under `--duration 2`). A start time given by `--set` in
+    `overrides` is the user asking for what the run cannot do: a ScenarioError naming it.
+    `raw` is not changed."""
+    sc = from_dict(copy.deepcopy(raw))
+    given = _starts_given(overrides)
+    late = [i for i, d in enumerate(sc.disturbances) if d.start_s >= sc.duration_s]
+    for i in late:
+        if i in given:
+            d = sc.disturbances[i]
+            raise ScenarioError(f"--set {given[i]}: the {d.kind} would start at {d.start_s:g} s, at or after the "
+                                f"run's end ({sc.duration_s:g} s)")
+    if not late:
+        return raw, []
+    kept = copy.deepcopy(raw)
+    kept["disturbances"] = [d for i, d in enumerate(raw["disturbances"]) if i not in late]
+    return kept, [{"kind": sc.disturbances[i].kind, "start_s": sc.disturbances[i].start_s,
+                   "end_s": sc.disturbances[i].end_s} for i in late]
