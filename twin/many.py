@@ -119,14 +119,31 @@ class Runner:
         sc = self.scenario
         return resolve(sc, load_robot(sc.model, timestep_s=sc.physics_timestep_s)).gains()
 
-    def run(self, params: dict[str, np.ndarray], objective: str | None = None) -> list[dict]:
+    def run(self, params: dict[str, np.ndarray], objective: str | None = None, *,
+            progress: Callable[[float], None] | None = None) -> list[dict]:
+        """Every robot's row, in the order of `params`. `progress(fraction of the robots
+        done)` is called as each chunk finishes (a chunk is one batch: no finer)."""
         n = len(next(iter(params.values()))) if params else 1
         starts = list(range(0, n, self.chunk))
         chunks = [{k: [float(x) for x in np.asarray(v)[s:s + self.chunk]] for k, v in params.items()} for s in starts]
+        sizes = [min(self.chunk, n - s) for s in starts]
         self.evaluations += n
         if self.backend == "local":
-            return [row for c in chunks for row in _run_chunk(self.raw, c, objective, self.nthread)]
+            rows, done = [], 0
+            for c, size in zip(chunks, sizes, strict=True):
+                rows += _run_chunk(self.raw, c, objective, self.nthread)
+                done += size
+                if progress is not None:
+                    progress(done / n)
+            return rows
         futures = [self._remote.remote(self.raw, c, objective, 1) for c in chunks]
+        if progress is not None:
+            size_of = dict(zip(futures, sizes, strict=True))
+            pending, done = list(futures), 0
+            while pending:
+                ready, pending = self._ray.wait(pending, num_returns=1)
+                done += sum(size_of[f] for f in ready)
+                progress(done / n)
         return [row for part in self._ray.get(futures) for row in part]
 
     def close(self) -> None:
@@ -254,13 +271,15 @@ def _metric(row: dict, name: str) -> float:
     return math.nan if v is None else float(v)
 
 
-def sweep(runner: Runner, vary: dict[str, tuple[float, float]], *, samples: int, seed: int) -> dict[str, Any]:
-    """Uniform samples of the varied parameters (seeded); the distribution of each metric."""
+def sweep(runner: Runner, vary: dict[str, tuple[float, float]], *, samples: int, seed: int,
+          progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Uniform samples of the varied parameters (seeded); the distribution of each metric.
+    `progress` as for `Runner.run`."""
     if samples < 1:
         raise ScenarioError(f" must be >= 1, got {samples}", arg="samples")
     rng = np.random.default_rng(seed)
     draws = {k: rng.uniform(lo, hi, samples) for k, (lo, hi) in vary.items()}
-    rows = runner.run(draws)
+    rows = runner.run(draws, progress=progress)
     names = sweep_metrics(runner.scenario)
     table = {name: np.array([_metric(r, name) for r in rows]) for name in names}
     conv = table["converged_at_s.0.05"]
