@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -125,12 +128,141 @@ def test_real_process_exit_codes_and_no_traceback():
     assert usage.returncode == 2 and "Traceback" not in usage.stderr
 
 
-def test_paper_prints_the_comparison_table(tmp_path, capsys):
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def test_paper_prints_the_comparison_table_with_its_thresholds(tmp_path, capsys):
     assert main(["paper", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| claim" in out and "MISS" not in out, out
-    assert (tmp_path / "hypotrochoid" / "metrics.json").exists()
-    assert (tmp_path / "lissajous" / "timeseries.csv").exists()
+    lines = out.splitlines()
+    assert _cells(lines[0]) == ["claim", "paper", "twin", "threshold", "verdict"], lines[0]
+    rows = {_cells(ln)[0]: _cells(ln) for ln in lines[2:] if ln.startswith("| ")}
+    assert len(rows) == 9 and all(r[4] == "pass" for r in rows.values()), out
+    # the rule behind each verdict is printed: the 82 % trailing passes against > 50 %
+    trail = rows["hypotrochoid: robot trails B after the first round (X1 > 0)"]
+    assert re.fullmatch(r"\d+(\.\d)? % of the time", trail[2]) and trail[3] == "> 50 %", trail
+    assert rows["hypotrochoid: abs(X2), mean of the last 20 s"][3] == "<= 3 mm"
+    assert all(re.match(r"(<=|<|>=|>) ", r[3]) for r in rows.values()), rows
+    wrote = lines[-1]
+    for name in ("hypotrochoid", "lissajous"):
+        for f in ("metrics.json", "timeseries.csv"):
+            assert (tmp_path / name / f).exists() and str(tmp_path / name / f) in wrote, wrote
+
+    assert main(["paper", "--json"]) == 0
+    captured = capsys.readouterr()
+    claims = json.loads(captured.out)["claims"]
+    assert "wrote" not in captured.err  # nothing written without --out
+    assert [c["claim"] for c in claims] == list(rows)
+    for c in claims:
+        row = rows[c["claim"]]
+        assert set(c) == {"claim", "paper", "twin", "threshold", "verdict"}
+        assert c["paper"] == row[1] and c["verdict"] == row[4] == "pass"
+        assert row[2].lstrip("+").startswith(f"{c['twin']['value']:.3g} {c['twin']['unit']}"), (c, row)
+        assert row[3].startswith(f"{c['threshold']['op']} {c['threshold']['value']:.3g} {c['threshold']['unit']}")
+    by = {c["claim"]: c for c in claims}
+    trail = by["hypotrochoid: robot trails B after the first round (X1 > 0)"]
+    assert trail["threshold"] == {"op": ">", "value": 50.0, "unit": "%", "note": None}
+    assert trail["twin"]["unit"] == "%" and trail["twin"]["value"] > 50.0
+
+
+def test_a_disturbance_after_the_runs_end(capsys):
+    # the scenario's own block at 70 s, under a 2 s run: the run goes on without it and says so
+    assert main(["sim", "lissajous", "--duration", "2"]) == 0
+    out = capsys.readouterr().out
+    (line,) = [ln for ln in out.splitlines() if "wheel_block" in ln]
+    assert re.fullmatch(r"  wheel_block at 70 s +after the run's end \(2 s\): not applied", line), line
+    assert "peak path error" not in out and "before the wheel_block" not in out
+    assert main(["sim", "lissajous", "--duration", "2", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["disturbances"] == []
+    assert m["disturbances_not_applied"] == [{"kind": "wheel_block", "start_s": 70.0, "end_s": 71.5}]
+    # a start the user gives after the end is refused, named as typed
+    for argv in (["sim", "lissajous", "--set", "disturbances.0.start_s=200"],
+                 ["sim", "lissajous", "--duration", "50", "--set", "disturbances.0.start_s=50"],
+                 ["sweep", "lissajous", "--duration", "5", "--set", "disturbances.0.start_s=6",
+                  "--vary", "K1=0.1:0.2", "--samples", "1"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("twin: --set disturbances.0.start_s="), err
+        assert "after the run's end" in err
+    # before the end, the same --set runs
+    assert main(["sim", "lissajous", "--duration", "3", "--set", "disturbances.0.start_s=1", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert [d["start_s"] for d in m["disturbances"]] == [1.0] and m["disturbances_not_applied"] == []
+
+
+FAILING = [
+    pytest.param(["sim", "shove", "--duration", "5", "--set", "disturbances.0.force_n=[1e12, 0.0]"], "diverged",
+                 id="diverged"),
+    pytest.param(["sim", "line", "--set", "timing.physics_timestep_s=0.0007"], "whole number of physics steps",
+                 id="timestep"),
+    pytest.param(["sim", "line", "--connect", "127.0.0.1:1"], "no Rerun viewer is listening", id="viewer"),
+]
+
+
+@pytest.mark.parametrize(("argv", "words"), FAILING)
+def test_a_failed_run_leaves_no_folder_it_made_and_keeps_the_users(tmp_path, capsys, argv, words):
+    new = tmp_path / "new" / "deeper"
+    assert main([*argv, "--out", str(new)]) == 2
+    assert words in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # both folders it made are gone
+    mine = tmp_path / "mine"
+    (mine / "old").mkdir(parents=True)
+    (mine / "notes.txt").write_text("keep me")
+    (tmp_path / "empty").mkdir()
+    for out in (mine, mine / "old", tmp_path / "empty"):
+        assert main([*argv, "--out", str(out)]) == 2
+        assert words in capsys.readouterr().err
+    assert (mine / "notes.txt").read_text() == "keep me" and (mine / "old").is_dir()
+    assert (tmp_path / "empty").is_dir()  # the user's, if empty
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["empty", "mine", "notes.txt", "old"]
+
+
+def _wait_for(path, proc, *, size, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while not (path.exists() and path.stat().st_size > size):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"{path} never appeared"
+        time.sleep(0.01)
+
+
+def test_ctrl_c_leaves_no_empty_folder_and_names_the_partial_recording(tmp_path):
+    out, rrd = tmp_path / "runs" / "h", tmp_path / "rec" / "h.rrd"
+    # 600 s simulated: several seconds of wall time, so the signal lands inside the run
+    p = subprocess.Popen([sys.executable, "-m", "twin.cli", "sim", "hypotrochoid", "--duration", "600",
+                          "--out", str(out), "--rrd", str(rrd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        # past the sink's opening (1 kB) and its static scene (75 kB): the loop is logging rows
+        _wait_for(tmp_path / "rec" / "h.partial.rrd", p, size=1_000_000)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"the Rerun recording up to then is {tmp_path / 'rec' / 'h.partial.rrd'}" in err, err
+    assert "<name>" not in err
+    assert not (tmp_path / "runs").exists()  # the folders it made for --out, empty, are gone
+    assert (tmp_path / "rec" / "h.partial.rrd").exists() and not rrd.exists()
+
+
+def test_every_command_lists_every_file_it_wrote(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["sim", "line", "--duration", "1", "--out", str(out), "--rrd", str(tmp_path / "l.rrd")]) == 0
+    wrote = capsys.readouterr().out.splitlines()[-1]
+    assert wrote == f"  wrote {out / 'metrics.json'}, {out / 'timeseries.csv'}, {tmp_path / 'l.rrd'}", wrote
+    # with JSON on stdout, the list goes to stderr
+    assert main(["sim", "line", "--duration", "1", "--out", str(out), "--json"]) == 0
+    captured = capsys.readouterr()
+    json.loads(captured.out)
+    assert captured.err == f"  wrote {out / 'metrics.json'}, {out / 'timeseries.csv'}\n"
+    sw = tmp_path / "sw"
+    assert main(["sweep", "line", "--duration", "1", "--vary", "K1=0.1:0.2", "--samples", "2", "--out", str(sw)]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == f"  wrote {sw / 'sweep.csv'}, {sw / 'summary.json'}"
+    assert sorted(p.name for p in sw.iterdir()) == ["summary.json", "sweep.csv"]
 
 
 def test_installed_package_finds_its_models_from_any_folder(tmp_path):

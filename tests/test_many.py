@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -121,3 +124,57 @@ def test_bad_tune_and_sweep_input_is_one_line(capsys, args, words):
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
+
+
+def test_sweep_and_tune_tables_read_like_a_runs_summary(tmp_path, capsys):
+    assert main(["sweep", "lissajous", "--duration", "74", "--vary", "wheel_friction=0.5:1.0", "--samples", "2",
+                 "--chunk", "2"]) == 0
+    out = capsys.readouterr().out
+    for label, unit in (("lateral error |X2|, final", "mm"), ("path error, mean of the last 20 s", "mm"),
+                        ("on the path: within 5 cm from", "s"), ("wheel_block at 70 s: peak path error", "mm"),
+                        ("wheel_block at 70 s: back under 5 cm", "s after it ended"), ("saturated", "%"),
+                        ("max wheel speed", "rad/s"), ("integral of |X2| over the run", "m s")):
+        (line,) = [ln for ln in out.splitlines() if ln.startswith(f"  {label}  ")]
+        cells = re.findall(r"(\S+) " + re.escape(unit) + r"(?=\s|$)", line[len(label) + 2:])
+        assert len(cells) == 3, (label, line)  # median, 5th and 95th percentile, each in its unit
+    assert "_m" not in out and "0.0" not in out  # no key names, no metres
+    # a 2 s sweep of the Lissajous: its block is after the end, said once, and no column of "never"
+    assert main(["sweep", "lissajous", "--duration", "2", "--vary", "K1=0.1:0.2", "--samples", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "  wheel_block at 70 s: after the run's end (2 s): not applied" in out.splitlines()
+    assert "peak path error" not in out
+    assert main(["tune", "circle", "--duration", "4", "--budget", "3", "--popsize", "2"]) == 0
+    out = capsys.readouterr().out
+    for label in ("lateral error |X2|, mean of the whole 4 s run", "on the path: within 5 cm from",
+                  "integral of |X2| over the run", "max wheel speed"):
+        assert any(ln.startswith(f"  {label}  ") for ln in out.splitlines()), (label, out)
+    assert "abs(X2)" not in out and " mm" in out
+
+
+def test_sweep_shows_progress_on_a_terminal_only(tmp_path):
+    import os
+    import pty
+
+    argv = [sys.executable, "-m", "twin.cli", "sweep", "hypotrochoid", "--duration", "40", "--vary", "K1=0.1:0.2",
+            "--samples", "6", "--chunk", "1"]
+    plain = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert plain.returncode == 0 and plain.stderr == "", plain.stderr  # not a terminal: quiet
+    master, slave = pty.openpty()
+    try:
+        p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=slave)
+        os.close(slave)
+        seen = b""
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # the far end closed: the process has exited
+                break
+            if not chunk:
+                break
+            seen += chunk
+        p.wait(timeout=300)
+    finally:
+        os.close(master)
+    assert p.returncode == 0
+    shown = [float(x) for x in re.findall(rb"\] +(\d+\.\d) %", seen)]
+    assert shown and any(0 < x < 100 for x in shown), seen  # the bar of sim and paper, as chunks finish

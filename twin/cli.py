@@ -5,7 +5,9 @@
     twin paper --out runs/paper
 
 User errors (a `TwinError`) print one line, `twin: <what is wrong>`, and exit 2; argparse
-usage errors exit 2 as well. Nothing is written for a run that fails before it ends.
+usage errors exit 2 as well. Nothing is written for a run that fails before it ends, and
+an output folder the run created is removed again if it is still empty (`RunOutputs.abort`);
+what a command writes, it lists.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import ScenarioError, TwinError
+from .summary import claims_table, columns, describe, fmt, paper_claims, summary
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,10 +69,32 @@ def run_scenario(source: str, overrides: Sequence[str], *, duration: float | Non
     return from_dict(scenario_raw(source, overrides, duration=duration))
 
 
-def _run(scenario, *, progress: bool, sinks=()):
+def runnable_raw(source: str, overrides: Sequence[str], *, duration: float | None
+                 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """As `scenario_raw`, for a run that ends at the scenario's end (sim, tune, sweep):
+    without the scenario's disturbances that start after it, and those left out; a start
+    after the end that --set gave is an error."""
+    from .scenario import without_late_disturbances
+
+    items = list(overrides)
+    return without_late_disturbances(scenario_raw(source, items, duration=duration), items)
+
+
+def _load_checked(scenario):
+    """The scenario's robot, its rates checked against it: a timestep the model refuses
+    is refused before any output is opened, so it leaves nothing behind."""
+    from .config import resolve
+    from .model import load_robot
+
+    robot = load_robot(scenario.model, timestep_s=scenario.physics_timestep_s)
+    resolve(scenario, robot)
+    return robot
+
+
+def _run(scenario, *, progress: bool, sinks=(), robot=None):
     from .sim import Simulation
 
-    sim = Simulation(scenario, sinks=sinks)
+    sim = Simulation(scenario, sinks=sinks, robot=robot)
     cb = _progress(progress)
     result = sim.run(progress=cb)
     if cb is not None:
@@ -104,84 +129,67 @@ def _serve_until_interrupted(url: str, sink) -> None:
         sink.release_viewers()
 
 
-def _fmt(v: Any, unit: str = "", *, zero: float = 0.0) -> str:
-    """A figure for a summary: 4 significant digits; below `zero` (what the measurement
-    cannot tell from nothing) it reads 0."""
-    if v is None:
-        return "never"
-    if isinstance(v, float):
-        return f"0{unit}" if abs(v) < zero else f"{v:.4g}{unit}"
-    return f"{v}{unit}"
-
-
-def _mm(v: float | None) -> str:
-    # a micrometre: far below an encoder count at the wheel (25 um of travel here)
-    return _fmt(None if v is None else v * 1e3, " mm", zero=1e-3)
-
-
-def _summary(m: dict[str, Any]) -> str:
-    """The metrics as lines that say what they measure: each names its threshold and its
-    window (the last 20 s is the run's last 20 s, or the whole run when shorter)."""
-    dur = m["duration_s"]
-    window = "last 20 s" if dur > 20.0 + 1e-9 else f"whole {dur:g} s run"
-    dist = m["disturbances"]
-    before = f" (before the {dist[0]['kind']} at {dist[0]['start_s']:g} s)" if dist else ""
-    rows = [
-        ("scenario", m["scenario"]),
-        ("duration", _fmt(dur, " s")),
-        ("lateral error |X2|, final", _mm(m["lateral_error_final_m"])),
-        (f"lateral error |X2|, mean of the {window}", _mm(m["lateral_error_mean_last_20s_m"])),
-        (f"path error, mean of the {window}", _mm(m["path_error_mean_last_20s_m"])),
-    ]
-    for thr, when in m["converged_at_s"].items():
-        rows.append((f"on the path: within {float(thr) * 100:g} cm from", _fmt(when, " s") + before))
-    for d in dist:
-        at = f"{d['kind']} at {d['start_s']:g} s"
-        rows.append((f"{at}: peak path error", _mm(d["peak_path_error_m"])))
-        rec = d["recovered_after_s"]
-        rows.append((f"{at}: back under 5 cm", "never" if rec is None else f"{_fmt(rec, ' s')} after it ended"))
-    rows += [
-        ("max wheel speed", _fmt(m["max_wheel_speed_rad_s"], " rad/s")),
-        ("saturated", _fmt(100 * m["saturated_fraction"], " %")),
-        ("wall time", f"{m['wall_time_s']:.2f} s ({m['real_time_factor']:.0f}x real time)"),
-    ]
-    w = max(len(k) for k, _ in rows)
-    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
-
-
 @dataclass
 class RunOutputs:
     """What a run writes and where it logs, checked before the run starts."""
 
-    out: Any = None
+    out_dir: Any = None  # a twin.outputs.OutDir
     plot: Any = None
     sink: Any = None
 
-    def abort(self) -> None:
-        if self.sink is not None:
-            self.sink.close(complete=False)  # what was logged stays, under the .partial.rrd name
-            self.sink.release_viewers()
+    @property
+    def out(self):
+        return None if self.out_dir is None else self.out_dir.path
+
+    def abort(self, exc: BaseException | None = None) -> None:
+        """After a failed run (`exc`, by default the exception being handled): what was
+        logged stays, under the .partial.rrd name, and a note on `exc` names that file for
+        the one line `main` prints; folders the run created and left empty go."""
+        exc = sys.exception() if exc is None else exc
+        try:
+            if self.sink is not None:
+                try:
+                    self.sink.close(complete=False)
+                finally:
+                    self.sink.release_viewers()
+                kept = self.sink.partial_path
+                if exc is not None and kept is not None and kept.exists():
+                    exc.add_note(f"the Rerun recording up to then is {kept}")
+        finally:
+            if self.out_dir is not None:
+                self.out_dir.discard()
 
 
 def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs:
     """--out, --plot and the Rerun sinks of `add_output_args`, opened (or refused) now, so a
     typo costs no run time."""
-    from .outputs import prepare_out_dir
+    from .outputs import OutDir
 
     if not (math.isfinite(args.display_rate) and args.display_rate > 0):
         raise ScenarioError(f"--display-rate must be > 0 Hz, got {args.display_rate:g}")
     o = RunOutputs()
-    o.out = prepare_out_dir(args.out) if args.out else None
-    if args.plot:
-        from .plot import check_png_path
+    o.out_dir = OutDir.make(args.out) if args.out else None
+    try:
+        if args.plot:
+            from .plot import check_png_path
 
-        o.plot = check_png_path(args.plot)
-    targets = _rerun_targets(args)
-    if targets is not None:
-        from .rerun_log import RerunSink
+            o.plot = check_png_path(args.plot)
+        targets = _rerun_targets(args)
+        if targets is not None:
+            from .rerun_log import RerunSink
 
-        o.sink = RerunSink(targets, recording_name=recording_name, display_rate_hz=args.display_rate)
+            o.sink = RerunSink(targets, recording_name=recording_name, display_rate_hz=args.display_rate)
+    except BaseException:
+        o.abort()
+        raise
     return o
+
+
+def _print_written(written: Sequence[Any], *, json_mode: bool) -> None:
+    """Every file a command wrote, on one line: on stdout after a table, on stderr when
+    stdout is JSON."""
+    if written:
+        print("  wrote " + ", ".join(str(w) for w in written), file=sys.stderr if json_mode else sys.stdout)
 
 
 def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, scenario,
@@ -202,33 +210,44 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
     if args.json:
         print(metrics_json(result.metrics))
     else:
-        print(_summary(result.metrics))
+        print(summary(result.metrics))
         for line in extra_lines:
             print(f"  {line}")
-        if written:
-            print("  wrote " + ", ".join(str(w) for w in written))
+    _print_written(written, json_mode=args.json)
     if o.sink is not None and o.sink.serve_url is not None:
         _serve_until_interrupted(o.sink.serve_url, o.sink)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from .scenario import from_dict
+
     # every input is checked before the run, so a typo costs no simulated time
-    scenario = run_scenario(args.scenario, args.set, duration=args.duration)
+    raw, not_applied = runnable_raw(args.scenario, args.set, duration=args.duration)
+    scenario = from_dict(raw)
+    robot = _load_checked(scenario)
     o = prepare_outputs(args, scenario.name)
     try:
-        sim, result = _run(scenario, progress=sys.stderr.isatty(), sinks=[o.sink] if o.sink else [])
+        sim, result = _run(scenario, progress=sys.stderr.isatty(), sinks=[o.sink] if o.sink else [], robot=robot)
     except BaseException:
         o.abort()
         raise
+    result.metrics["disturbances_not_applied"] = not_applied
     finish_outputs(args, o, result, sim.rows, scenario)
     return 0
 
 
 def _runner(args: argparse.Namespace):
+    """The Runner of tune and sweep, and the disturbances left out as after the run's end."""
     from .many import Runner
 
-    return Runner(scenario_raw(args.scenario, args.set, duration=args.duration), backend=args.backend,
-                  address=args.address, chunk=args.chunk)
+    raw, not_applied = runnable_raw(args.scenario, args.set, duration=args.duration)
+    return Runner(raw, backend=args.backend, address=args.address, chunk=args.chunk), not_applied
+
+
+def _not_applied_lines(not_applied: Sequence[dict[str, Any]], duration_s: float) -> list[str]:
+    from .summary import not_applied_line
+
+    return [": ".join(not_applied_line(d, duration_s)) for d in not_applied]
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -243,7 +262,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         save = Path(args.save)
         if save.suffix != ".toml" or save.is_dir():
             raise ScenarioError(f"--save: the file name must end in .toml, got '{save}'")
-    runner = _runner(args)
+    runner, not_applied = _runner(args)
     try:
         def progress(gen: int, used: int, best: float) -> None:
             if not args.json:
@@ -259,31 +278,37 @@ def cmd_tune(args: argparse.Namespace) -> int:
         include = args.scenario if not args.scenario.endswith(".toml") else str(Path(args.scenario).resolve())
         text = tuned_toml(result, include=include, command="twin " + " ".join(sys.argv[1:]))
         atomic_write(save, lambda f: f.write(text))
+    result["disturbances_not_applied"] = not_applied
+    written = [save] if args.save else []
     if args.json:
         print(json.dumps(result, indent=2))
+        _print_written(written, json_mode=True)
         return 0
     b, base = result["best"], result["baseline"]
+    duration = runner.scenario.duration_s
+    unit = {"iae_x2": " m s", "converged_at": " s"}.get(result["objective"], "")
     rows = [("", "starting gains", "best")]
     for k in b["params"]:
-        rows.append((k, f"{base['params'][k]:.4g}", f"{b['params'][k]:.4g}"))
-    rows += [
-        (f"objective ({result['objective']})", f"{base['objective']:.5g}", f"{b['objective']:.5g}"),
-        ("integral of abs(X2) (m s)", f"{base['x2_integral_m_s']:.4g}", f"{b['x2_integral_m_s']:.4g}"),
-    ]
-    for thr in base["converged_at_s"]:
-        rows.append((f"on the path within {float(thr) * 100:g} cm from",
-                     _fmt(base["converged_at_s"][thr], " s"), _fmt(b["converged_at_s"][thr], " s")))
-    rows += [
-        ("abs(X2) mean of last 20 s", _fmt(base["lateral_error_mean_last_20s_m"] * 1e3, " mm"),
-         _fmt(b["lateral_error_mean_last_20s_m"] * 1e3, " mm")),
-        ("saturated", _fmt(100 * base["saturated_fraction"], " %"), _fmt(100 * b["saturated_fraction"], " %")),
-        ("max wheel speed", _fmt(base["max_wheel_speed_rad_s"], " rad/s"), _fmt(b["max_wheel_speed_rad_s"], " rad/s")),
-    ]
-    w = [max(len(r[i]) for r in rows) for i in range(3)]
-    print("\n".join(f"  {a:<{w[0]}}  {c:>{w[1]}}  {d:>{w[2]}}" for a, c, d in rows))
-    print(f"  {result['evaluations']} evaluations in {result['generations']} generations"
-          + (f"; wrote {args.save}" if args.save else ""))
+        rows.append((k, fmt(base["params"][k]), fmt(b["params"][k])))
+    rows.append((f"objective ({result['objective']})", fmt(base["objective"], unit), fmt(b["objective"], unit)))
+    names = ["x2_integral_m_s", *(f"converged_at_s.{thr}" for thr in base["converged_at_s"]),
+             "lateral_error_final_m", "lateral_error_mean_last_20s_m", "path_error_mean_last_20s_m",
+             "saturated_fraction", "max_wheel_speed_rad_s"]
+    for name in names:
+        label, show = describe(name, duration_s=duration)
+        rows.append((label, show(_tuned_value(base, name)), show(_tuned_value(b, name))))
+    print(columns(rows))
+    for line in _not_applied_lines(not_applied, duration):
+        print(f"  {line}")
+    print(f"  {result['evaluations']} evaluations in {result['generations']} generations")
+    _print_written(written, json_mode=False)
     return 0
+
+
+def _tuned_value(row: dict[str, Any], name: str):
+    if name.startswith("converged_at_s."):
+        return row["converged_at_s"][name.split(".", 1)[1]]
+    return row[name]
 
 
 def parse_vary(items: Sequence[str], scenario=None) -> dict[str, tuple[float, float]]:
@@ -323,18 +348,29 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .many import sweep
 
     vary = parse_vary(args.vary, run_scenario(args.scenario, args.set, duration=args.duration))
-    out = None
-    if args.out:
-        from .outputs import prepare_out_dir
-
-        out = prepare_out_dir(args.out)
-    runner = _runner(args)
+    runner, not_applied = _runner(args)
+    out_dir = None
     try:
-        result = sweep(runner, vary, samples=args.samples, seed=args.seed)
+        if args.out:
+            from .outputs import OutDir
+
+            out_dir = OutDir.make(args.out)
+        cb = _progress(sys.stderr.isatty())
+        result = sweep(runner, vary, samples=args.samples, seed=args.seed, progress=cb)
+        if cb is not None:
+            cb(1.0)
+    except BaseException:
+        if out_dir is not None:
+            out_dir.discard()
+        raise
     finally:
         runner.close()
-    if out is not None:
+    result["disturbances_not_applied"] = not_applied
+    written = []
+    if out_dir is not None:
         from .outputs import atomic_write
+
+        out = out_dir.path
 
         def write_csv(f):
             w = csv.writer(f)
@@ -346,99 +382,75 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         atomic_write(out / "sweep.csv", write_csv)
         atomic_write(out / "summary.json", lambda f: f.write(json.dumps(
             {k: v for k, v in result.items() if k != "rows"}, indent=2) + "\n"))
+        written = [out / "sweep.csv", out / "summary.json"]
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=2))
+        _print_written(written, json_mode=True)
         return 0
-    rows = [("metric", "median", "p05", "p95")]
+    sc = runner.scenario
+    dist = [(d.kind, d.start_s) for d in sorted(sc.disturbances, key=lambda d: d.start_s)]
+    rows = [("", "median", "5th percentile", "95th percentile")]
     for name, d in result["metrics"].items():
-        rows.append((name, *(("n/a" if d[q] is None else f"{d[q]:.4g}") for q in ("median", "p05", "p95"))))
-    w = [max(len(r[i]) for r in rows) for i in range(4)]
+        label, show = describe(name, duration_s=sc.duration_s, disturbances=dist)
+        # a quantile over no finite value: a time no run reached reads "never"
+        rows.append((label, *(show(d[q]) for q in ("median", "p05", "p95"))))
     print(f"  {result['samples']} samples (seed {result['seed']}), varying "
           + ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in vary.items()))
-    print("\n".join(f"  {a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}  {d:>{w[3]}}" for a, b, c, d in rows))
+    print(columns(rows))
+    for line in _not_applied_lines(not_applied, sc.duration_s):
+        print(f"  {line}")
     print(f"  converged (path error < 5 cm): {100 * result['converged_fraction']:.0f} % of the runs"
-          + (f"; wrote {out / 'sweep.csv'}" if out else ""))
+          " (the times above are of the runs that got there)")
+    _print_written(written, json_mode=False)
     return 0
 
 
-def paper_claims(hyp: dict[str, Any], lis: dict[str, Any], hyp_log=None) -> list[tuple[str, str, str, bool]]:
-    """Each claim of the paper as (claim, paper's figure, twin's figure, holds?)."""
-    import numpy as np
-
-    rows: list[tuple[str, str, str, bool]] = []
-    mean20 = hyp["lateral_error_mean_last_20s_m"]
-    final = hyp["lateral_error_final_m"]
-    rows.append(("hypotrochoid: abs(X2) mean of last 20 s <= 3 mm", "< 1.2 mm at the end", f"{mean20 * 1e3:.2f} mm",
-                 mean20 <= 0.003))
-    rows.append(("hypotrochoid: abs(X2) final <= 5 mm", "< 1.2 mm", f"{final * 1e3:.2f} mm", final <= 0.005))
-    if hyp_log is not None:
-        t, x2 = hyp_log["t"], np.abs(hyp_log["X2"])
-        early = float(np.mean(x2[(t >= 40) & (t < 60)]))
-        rows.append(("hypotrochoid: lateral error decays", "decreasing",
-                     f"{early * 1e3:.1f} mm (40-60 s) -> {mean20 * 1e3:.2f} mm (last 20 s)", mean20 < early))
-    conv = hyp["converged_at_s"]["0.05"]
-    rows.append(("hypotrochoid: transient (path error < 5 cm from)", "about 60 s", _fmt(conv, " s"),
-                 conv is not None and conv <= 60.0))
-    trail = hyp["trailing_fraction_after_first_lap"]
-    rows.append(("hypotrochoid: robot trails B after the first round (X1 > 0)", "always behind",
-                 f"{100 * trail:.0f} % of the time", trail is not None and trail > 0.5))
-    wmax = hyp["max_wheel_speed_rad_s"]
-    rows.append(("hypotrochoid: wheel speeds within the limit", "<= 9.9 rad/s", f"{wmax:.2f} rad/s", wmax <= 9.9))
-    c01 = lis["converged_at_s"]["0.1"]
-    rows.append(("lissajous: on the path (within 10 cm) from", "< 20 s", _fmt(c01, " s"),
-                 c01 is not None and c01 <= 20))
-    block = next((d for d in lis["disturbances"] if d["kind"] == "wheel_block"), None)
-    if block is not None:
-        dev = block["peak_path_error_m"] - block["path_error_before_m"]
-        rows.append(("lissajous: the 70 s block deviates the robot (>= 1 cm)", "visible deviation",
-                     f"+{dev * 1e2:.1f} cm", dev >= 0.01))
-        rec = block["recovered_after_s"]
-        rows.append(("lissajous: back on the path (< 5 cm) after the block", "a few seconds", _fmt(rec, " s"),
-                     rec is not None and rec <= 10))
-    return rows
-
-
 def cmd_paper(args: argparse.Namespace) -> int:
-    from .outputs import prepare_out_dir, write_outputs
+    import json
+
+    from .outputs import OutDir, write_outputs
 
     if (args.rrd or args.plot) and not args.out:
         raise ScenarioError("--rrd and --plot of twin paper write under --out DIR; give --out")
-    out = prepare_out_dir(args.out) if args.out else None
+    out_dir = OutDir.make(args.out) if args.out else None
     results = {}
-    for name in ("hypotrochoid", "lissajous"):
-        print(f"running {name} ...", file=sys.stderr)
-        scenario = run_scenario(name, [], duration=None)
-        sink = None
-        if args.rrd and out is not None:
-            from pathlib import Path
+    written: list[Any] = []
+    try:
+        for name in ("hypotrochoid", "lissajous"):
+            print(f"running {name} ...", file=sys.stderr)
+            scenario = run_scenario(name, [], duration=None)
+            sink = None
+            if args.rrd and out_dir is not None:
+                from .rerun_log import RerunSink, RerunTargets
 
-            from .rerun_log import RerunSink, RerunTargets
+                sink = RerunSink(RerunTargets(rrd=out_dir.subdir(name) / f"{name}.rrd"), recording_name=name)
+            try:
+                sim, res = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
+            except BaseException:
+                RunOutputs(sink=sink).abort()
+                raise
+            results[name] = (sim, res)
+            if out_dir is not None:
+                where = out_dir.subdir(name)
+                write_outputs(where, res.metrics, res.log, sim.rows)
+                written += [where / "metrics.json", where / "timeseries.csv"]
+                if args.plot:
+                    from .plot import save_summary_png
 
-            (out / name).mkdir(exist_ok=True)
-            sink = RerunSink(RerunTargets(rrd=Path(out / name / f"{name}.rrd")), recording_name=name)
-        try:
-            sim, res = _run(scenario, progress=sys.stderr.isatty(), sinks=[sink] if sink else [])
-        except BaseException:
-            RunOutputs(sink=sink).abort()
-            raise
-        results[name] = (sim, res)
-        if out is not None:
-            (out / name).mkdir(exist_ok=True)
-            write_outputs(out / name, res.metrics, res.log, sim.rows)
-            if args.plot:
-                from .plot import save_summary_png
-
-                save_summary_png(res.log, sim.rows, res.metrics, scenario, out / name / f"{name}.png")
+                    written.append(save_summary_png(res.log, sim.rows, res.metrics, scenario, where / f"{name}.png"))
+                if sink is not None and sink.rrd_path is not None:
+                    written.append(sink.rrd_path)
+    except BaseException:
+        if out_dir is not None:
+            out_dir.discard()  # only what is still empty: a finished experiment's files stay
+        raise
     hyp, lis = results["hypotrochoid"][1], results["lissajous"][1]
-    rows = paper_claims(hyp.metrics, lis.metrics, hyp.log)
-    header = ("claim", "paper", "twin", "")
-    table = [header] + [(c, p, t, "pass" if ok else "MISS") for c, p, t, ok in rows]
-    widths = [max(len(r[i]) for r in table) for i in range(4)]
-    lines = ["| " + " | ".join(r[i].ljust(widths[i]) for i in range(4)) + " |" for r in table]
-    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    print("\n".join(lines))
-    if out is not None:
-        print(f"wrote {out}/hypotrochoid and {out}/lissajous")
+    claims = paper_claims(hyp.metrics, lis.metrics, hyp.log)
+    if args.json:
+        print(json.dumps({"claims": [c.as_json() for c in claims]}, indent=2))
+    else:
+        print(claims_table(claims))
+    _print_written(written, json_mode=args.json)
     return 0
 
 
@@ -508,6 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --out: a Rerun recording of each, DIR/<experiment>/<experiment>.rrd")
     pp.add_argument("--plot", action="store_true",
                     help="with --out: a summary figure of each, DIR/<experiment>/<experiment>.png")
+    pp.add_argument("--json", action="store_true",
+                    help="print the table as JSON: each claim, the paper's figure, the twin's (value, unit), the "
+                         "threshold and the verdict")
     pp.set_defaults(func=cmd_paper)
 
     def many_args(q: argparse.ArgumentParser) -> None:
@@ -566,6 +581,11 @@ def _on_sigterm(signum, frame):
     raise Terminated
 
 
+def _notes(e: BaseException) -> str:
+    """What the cleanup kept, noted on the exception (`RunOutputs.abort`), on the same line."""
+    return "".join(f"; {n}" for n in getattr(e, "__notes__", ()))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -578,12 +598,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except TwinError as e:
-        print(f"twin: {e.render(flag_of)}", file=sys.stderr)
+        print(f"twin: {e.render(flag_of)}{_notes(e)}", file=sys.stderr)
         return getattr(e, "exit_code", 2)
     except KeyboardInterrupt as e:
         how = "terminated" if isinstance(e, Terminated) else "interrupted"
-        print(f"twin: {how}; no output files were written for the unfinished run "
-              "(a Rerun recording stays as <name>.partial.rrd)", file=sys.stderr)
+        print(f"twin: {how}; no output files were written for the unfinished run{_notes(e)}", file=sys.stderr)
         return 143 if isinstance(e, Terminated) else 130
     finally:
         if previous is not None:
