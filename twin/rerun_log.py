@@ -216,13 +216,17 @@ class RerunSink:
         rec, p, log = self.rec, self.paths, sim.log
         index = self._index(log, rows)
         xpos, xquat = np.array(self._xpos), np.array(self._xquat)
-        self._xpos.clear()
-        self._xquat.clear()
         bodies = [(self._body_paths, xpos, xquat)]
         if self._shadow_paths:
             bodies.append((self._shadow_paths, np.array(self._sxpos), np.array(self._sxquat)))
             self._sxpos.clear()
             self._sxquat.clear()
+        # the frames are taken, poses and rows together, before any is sent: a Ctrl-C
+        # during the sending loses these frames, where it used to leave rows without
+        # poses for the closing flush to trip on (an IndexError instead of exit 130)
+        self._xpos.clear()
+        self._xquat.clear()
+        self._frames_sent = len(self._frame_rows)
         for paths, pos, quat in bodies:
             for b, path in enumerate(paths):
                 q = quat[:, b]
@@ -252,7 +256,6 @@ class RerunSink:
             sh = np.column_stack([log["x_shadow"][rows], log["y_shadow"][rows], z])
             rec.send_columns(p.shadow_trail, indexes=index,
                              columns=rr.Points3D.columns(positions=sh, colors=colour(_GREEN), radii=np.full(n, 0.003)))
-        self._frames_sent = len(self._frame_rows)
 
     def _log_events(self, sim: RunRecord, t_lo: float, t_hi: float) -> None:
         rec, p, log = self.rec, self.paths, sim.log
