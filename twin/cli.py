@@ -150,6 +150,9 @@ class RunOutputs:
             if self.sink is not None:
                 try:
                     self.sink.close(complete=False)
+                except Exception as e:  # the run's own failure is the one to report, not hidden by this
+                    if exc is not None:
+                        exc.add_note(f"closing the Rerun recording failed too ({type(e).__name__}: {e})")
                 finally:
                     self.sink.release_viewers()
                 kept = self.sink.partial_path
