@@ -65,35 +65,66 @@ class Trajectory:
         return x, y
 
     # theta2 continuity: whole turns counted on a grid fine enough that the heading moves
-    # well under pi between grid points; the grid grows on demand (a cache, not state
-    # that changes any answer).
-    _grid_t: np.ndarray | None = None
-    _grid_theta: np.ndarray | None = None
+    # well under pi between grid points. The grid is built in segments of _SEGMENT_S,
+    # each anchored on the last one's end, and only the last few are kept: a 24-hour
+    # run's grid would be 17 million points held at once. A cache, not state that
+    # changes any answer: the turns are whole numbers, the same from any grid fine enough.
+    _SEGMENT_S = 500.0
+    _KEEP_SEGMENTS = 4
 
     def _unwrap(self, t, wrapped):
-        t_max = float(np.max(t))
         t_min = float(np.min(t))
         if t_min < 0.0:
             raise ValueError(f"trajectory time must be >= 0 s, got {t_min} s")
-        if self._grid_t is None or t_max > self._grid_t[-1]:
-            self._build_grid(max(2.0 * t_max, 200.0))
-        ref = np.interp(t, self._grid_t, self._grid_theta)
+        tt = np.asarray(t, dtype=float)
+        seg = np.floor(tt / self._SEGMENT_S).astype(np.int64)
+        ref = np.empty(tt.shape)
+        for i in np.unique(seg):
+            g, th = self._segment(int(i))
+            sel = seg == i
+            ref[sel] = np.interp(tt[sel], g, th)
         turns = np.round((ref - wrapped) / (2.0 * math.pi))
         out = wrapped + 2.0 * math.pi * turns
         return float(out) if np.ndim(out) == 0 else out
 
-    def _build_grid(self, horizon_s: float) -> None:
+    def _segment(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The grid over [i, i + 1] segments: times and the unwrapped heading."""
+        cache = self.__dict__.get("_segments")
+        if cache is None:
+            # object.__setattr__: the frozen dataclasses below keep this cache all the same
+            cache = {"anchors": [], "grids": {}}
+            object.__setattr__(self, "_segments", cache)
+        grids, anchors = cache["grids"], cache["anchors"]
+        if i in grids:
+            return grids[i]
+        for j in range(len(anchors), i + 1):  # each segment starts where the last one ended
+            start = None if j == 0 else anchors[j - 1][1]
+            g, th = self._build_segment(j, start)
+            anchors.append((th[0], th[-1]))
+            grids[j] = (g, th)
+            while len(grids) > self._KEEP_SEGMENTS:
+                del grids[min(grids)]
+        if i not in grids:
+            g, th = self._build_segment(i, anchors[i - 1][1] if i else None)
+            grids[i] = (g, th)
+            while len(grids) > self._KEEP_SEGMENTS:
+                del grids[min(k for k in grids if k != i)]
+        return grids[i]
+
+    def _build_segment(self, i: int, start: float | None) -> tuple[np.ndarray, np.ndarray]:
         dt = 0.01
+        t0 = i * self._SEGMENT_S
         while True:
-            g = np.arange(0.0, horizon_s + dt, dt)
+            n = round(self._SEGMENT_S / dt)
+            g = t0 + np.arange(n + 1) * dt
             _, _, dx, dy, _, _ = self.derivatives(g)
-            th = np.unwrap(np.arctan2(dy, dx))
+            th = np.unwrap(np.broadcast_to(np.arctan2(dy, dx), g.shape))
             if np.max(np.abs(np.diff(th)), initial=0.0) < 0.5 or dt < 1e-5:
                 break
             dt /= 4.0
-        # object.__setattr__: the frozen dataclasses below keep this cache all the same.
-        object.__setattr__(self, "_grid_t", g)
-        object.__setattr__(self, "_grid_theta", th)
+        if start is not None:  # on from the previous segment's end (the same instant)
+            th = th + 2.0 * math.pi * np.round((start - th[0]) / (2.0 * math.pi))
+        return g, th
 
 
 @dataclass(frozen=True, eq=False)

@@ -46,7 +46,7 @@ from twin.model import load_robot
 from twin.plant import Plant
 from twin.record import COLUMNS, RunRecord
 from twin.scenario import Scenario
-from twin.sim import Result
+from twin.sim import RELEASE_LAG, Result
 from twin.step import ControlParams, ControlState, Observation, control_step, count_delta
 
 from . import protocol as P
@@ -205,6 +205,7 @@ class HostCore:
             source=source)
         self.record.gains.update({k: f32_round(v) for k, v in self.record.gains.items()})
         self.log = self.record.log
+        self._released = 0  # rows of a long session let go of (RunRecord.release)
         self.t0_s: float | None = None
         self._last: RobotSample | None = None
         self._last_host_s = 0.0
@@ -328,6 +329,10 @@ class HostCore:
                          sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - wl_m, swr - wr_m,
                          float(dcl) - self._count0[0], float(dcr) - self._count0[1])
         run.append((*rec, *extra))
+        if run.on_disk and run.rows - self._released > RELEASE_LAG:
+            # a long session lets the rows behind it leave RAM (twin.record.RAM_ROWS)
+            run.release(self._released, run.rows - RELEASE_LAG // 2)
+            self._released = run.rows - RELEASE_LAG // 2
         return rec.wL_cmd, rec.wR_cmd
 
     def _clock_ok(self, smp: RobotSample, host_time_s: float) -> bool:
@@ -432,17 +437,26 @@ class HostCore:
         metrics = compute_metrics(run, wall_time_s=wall_time_s)
         n = run.rows
         if n and self.shadow is not None:
+            log = self.log
+            # in chunks, so a long session's table is read in bounded memory: maxima, and
+            # the RMS as a NaN-skipping sum of squares over a count (np.nanmean's own sum)
+            pos_max, sq, cnt, counts_max = [], [0.0, 0.0], [0, 0], []
+            for lo, hi in run.chunks():
+                pos_max.append(np.nanmax(log["div_pos"][lo:hi]))
+                for i, (a, b) in enumerate((("div_wL", "div_wR"), ("div_cL", "div_cR"))):
+                    both = np.concatenate([log[a][lo:hi], log[b][lo:hi]])
+                    sq[i] += float(np.nansum(both ** 2))
+                    cnt[i] += int(np.count_nonzero(~np.isnan(both)))
+                    if i:
+                        counts_max.append(np.nanmax(np.abs(both)))
             metrics["shadow"] = {
-                "position_divergence_final_m": float(self.log["div_pos"][n - 1]),
-                "position_divergence_max_m": float(np.nanmax(self.log["div_pos"][:n])),
-                "wheel_speed_divergence_rms_rad_s": float(np.sqrt(np.nanmean(
-                    np.concatenate([self.log["div_wL"][:n], self.log["div_wR"][:n]]) ** 2))),
+                "position_divergence_final_m": float(log["div_pos"][n - 1]),
+                "position_divergence_max_m": float(np.nanmax(pos_max)),
+                "wheel_speed_divergence_rms_rad_s": float(np.sqrt(sq[0] / cnt[0])) if cnt[0] else math.nan,
                 # at 6400 counts/rev and 200 Hz a count is 0.2 rad/s of speed, so the speed
                 # figure is mostly quantisation; the angle in counts is not
-                "encoder_divergence_rms_counts": float(np.sqrt(np.nanmean(
-                    np.concatenate([self.log["div_cL"][:n], self.log["div_cR"][:n]]) ** 2))),
-                "encoder_divergence_max_counts": float(np.nanmax(np.abs(
-                    np.concatenate([self.log["div_cL"][:n], self.log["div_cR"][:n]])))),
+                "encoder_divergence_rms_counts": float(np.sqrt(sq[1] / cnt[1])) if cnt[1] else math.nan,
+                "encoder_divergence_max_counts": float(np.nanmax(counts_max)),
             }
         return Result(self.scenario, self.log, metrics, wall_time_s, self.record)
 

@@ -570,8 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: library argument names whose flag is not simply --name-with-dashes
-_FLAGS = {"display_rate_hz": "--display-rate", "names": "--params", "telemetry_rate_hz": "--telemetry-rate",
-          "firmware_rate_hz": "--firmware-rate"}
+_FLAGS = {"display_rate_hz": "--display-rate", "duration_s": "--duration", "names": "--params",
+          "telemetry_rate_hz": "--telemetry-rate", "firmware_rate_hz": "--firmware-rate"}
 
 
 def flag_of(arg: str) -> str:

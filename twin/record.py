@@ -140,7 +140,7 @@ class RunRecord:
         need = capacity * len(columns) * 8
         free = shutil.disk_usage(tempfile.gettempdir()).free
         if need > free:
-            raise ScenarioError(f"a run of {capacity:,} rows needs {_size(need)} of disk for its table; "
+            raise ScenarioError(f"{capacity:,} control periods need {_size(need)} of disk for the run's table; "
                                 f"{tempfile.gettempdir()} has {_size(free)} free", arg="duration_s")
         with tempfile.TemporaryFile(prefix="twin-run-") as f:  # the map keeps the file open
             f.truncate(need)
