@@ -272,6 +272,41 @@ def peak_rss_mb(*, rrd: bool, duration_s: float | None) -> float:
     return int(r.stdout.strip().splitlines()[-1]) / 1024.0  # KiB
 
 
+_CLI_RSS_PROBE = """
+import contextlib, io, sys
+from twin.cli import main
+with contextlib.redirect_stdout(io.StringIO()):
+    rc = main(sys.argv[1:])
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+print(rc, int(hwm.split()[1]))
+"""
+
+
+def long_run_rss(command: list[str], durations_s: tuple[float, float], *, hours: float,
+                 timeout_s: float = 900) -> dict[str, Any] | None:
+    """Peak RSS (MB, VmHWM) of one `twin` command at two durations, both past RAM_ROWS
+    (so both take the long run's path), and the straight line through them carried to
+    `hours` of run: what a run of that length would peak at, if its memory grew at all.
+    None where /proc/self/status is not there (not Linux)."""
+    if not Path("/proc/self/status").exists():
+        return None
+    peaks = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, d in enumerate(durations_s):
+            argv = [*command, "--duration", f"{d:g}", "--out", str(Path(tmp) / f"o{i}")]
+            r = subprocess.run([sys.executable, "-c", _CLI_RSS_PROBE, *argv], capture_output=True, text=True,
+                               timeout=timeout_s, check=True)
+            rc, kib = r.stdout.split()[-2:]
+            if rc != "0":
+                raise RuntimeError(f"twin {' '.join(argv)} exited {rc}: {r.stderr.strip()[-300:]}")
+            peaks.append(int(kib) / 1024.0)
+    (d1, d2), (m1, m2) = durations_s, peaks
+    slope = (m2 - m1) / (d2 - d1)  # MB per second of run
+    return {"command": " ".join(command), "durations_s": list(durations_s), "peak_rss_mb": peaks,
+            "growth_mb_per_hour": slope * 3600.0, "hours": hours,
+            "extrapolated_peak_rss_mb": m2 + max(0.0, slope) * (hours * 3600.0 - d2)}
+
+
 def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     duration = 10.0 if quick else None
     reps = 5
@@ -302,6 +337,10 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     say("peak memory")
     rss = peak_rss_mb(rrd=False, duration_s=duration)
     rss_rrd = peak_rss_mb(rrd=True, duration_s=duration)
+    # both durations past the 65 536 rows a run holds in RAM (655 s at 100 Hz)
+    say("peak memory of long runs (twin sim line, twin hil line), extrapolated")
+    long_sim = long_run_rss(["sim", "line"], (700.0, 1400.0) if quick else (1000.0, 4000.0), hours=24.0)
+    long_hil = None if quick else long_run_rss(["hil", "line", "--speed", "10"], (700.0, 1400.0), hours=2.0)
     import rerun
 
     from twin.model import load_robot
@@ -322,6 +361,8 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
         "hil_frames_lost": hil["frames_lost"],
         "peak_rss_mb": rss,
         "peak_rss_rrd_mb": rss_rrd,
+        "sim_24h_peak_rss_mb": long_sim["extrapolated_peak_rss_mb"] if long_sim else None,
+        "hil_2h_peak_rss_mb": long_hil["extrapolated_peak_rss_mb"] if long_hil else None,
         "batch_robot_s_per_s": batch_n * batch_duration / statistics.median(batch),
         "batch_over_raw": statistics.median(batch_raw) / statistics.median(batch),
         "batch_disturbed_robot_s_per_s": batch_n * batch_duration / statistics.median(batch_dist),
@@ -333,7 +374,7 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
                     "batch_raw": _stats(batch_raw),
                     "batch_disturbed": {**_stats(batch_dist), "robots": batch_n, "simulated_s": batch_duration,
                                         "scenario": "lissajous, the wheel block from 1 s for 1.5 s"},
-                    "text_link": text, "calibrate": cal},
+                    "text_link": text, "calibrate": cal, "long_sim": long_sim, "long_hil": long_hil},
         "scenario": SCENARIO,
         "quick": quick,
         "simulated_s": info["duration_s"],
@@ -348,7 +389,8 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
 #: figure -> (rule, bound): what each figure should be on this kind of machine
 TARGETS = {"sim_over_raw": ("<=", 1.3), "sim_over_replay": ("<=", 1.15), "rrd_overhead": ("<=", 0.20),
            "hil_latency_p99_ms": ("<=", 1.0), "hil_frames_lost": ("<=", 0), "batch_over_raw": (">=", 0.85),
-           "peak_rss_mb": ("<=", 150.0), "peak_rss_rrd_mb": ("<=", 300.0), "calibrate_s": ("<=", 60.0)}
+           "peak_rss_mb": ("<=", 150.0), "peak_rss_rrd_mb": ("<=", 300.0), "calibrate_s": ("<=", 60.0),
+           "sim_24h_peak_rss_mb": ("<=", 300.0), "hil_2h_peak_rss_mb": ("<=", 300.0)}
 
 
 def verdicts(f: dict[str, Any]) -> dict[str, bool]:
@@ -393,6 +435,13 @@ def format_table(f: dict[str, Any]) -> str:
         ("peak RSS, sim", f"{f['peak_rss_mb']:.0f} MB", "<= 150 MB", v("peak_rss_mb")),
         ("peak RSS, sim+rrd", f"{f['peak_rss_rrd_mb']:.0f} MB", "<= 300 MB", v("peak_rss_rrd_mb")),
     ]
+    for key, name in (("long_sim", "sim_24h_peak_rss_mb"), ("long_hil", "hil_2h_peak_rss_mb")):
+        x = d.get(key)
+        if x is not None:
+            runs = " and ".join(f"{m:.0f} MB at {s:g} s" for s, m in zip(x["durations_s"], x["peak_rss_mb"],
+                                                                      strict=True))
+            rows.append((f"peak RSS, twin {x['command']}, {x['hours']:g} h", f"{f[name]:.0f} MB (extrapolated)",
+                         f"{runs}: {x['growth_mb_per_hour']:+.1f} MB/h (<= 300 MB)", v(name)))
     head = (f"twin bench: {f['scenario']}, {f['simulated_s']:g} s simulated, timestep {f['timestep_s'] * 1e3:g} ms; "
             f"{m['cpu']}, {m['cores']} cores; mujoco {m['mujoco']}, numpy {m['numpy']}, rerun-sdk {m['rerun_sdk']}")
     if f["quick"]:

@@ -24,7 +24,7 @@ def test_bench_quick_prints_every_figure(tmp_path):
     assert json.loads(out.read_text()) == f
     for key in ("raw_s", "replay_s", "sim_s", "sim_over_raw", "sim_over_replay", "real_time_factor", "rrd_s",
                 "hil_latency_median_ms", "hil_latency_p99_ms", "peak_rss_mb", "peak_rss_rrd_mb",
-                "batch_robot_s_per_s", "batch_over_raw", "batch_disturbed_robot_s_per_s"):
+                "batch_robot_s_per_s", "batch_over_raw", "batch_disturbed_robot_s_per_s", "sim_24h_peak_rss_mb"):
         assert isinstance(f[key], float) and f[key] > 0, key
     assert isinstance(f["rrd_overhead"], float) and f["rrd_overhead"] > -1.0  # a fraction
     assert isinstance(f["hil_frames_lost"], int) and f["hil_frames_lost"] >= 0
