@@ -141,7 +141,8 @@ def test_a_clock_that_keeps_jumping_cannot_time_the_reference():
     from twin.scenario import load_scenario
 
     info = P.Info(layout_hash=P.LAYOUT_HASH, fw_major=0, fw_minor=4, fw_patch=0, encoder_cpr=6400,
-                  firmware_rate_hz=200, telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0)
+                  firmware_rate_hz=200, telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0,
+                  wheel_limit_rad_s=9.9, supply_voltage_v=12.0)
     steady = [k * 0.01 for k in range(100)]
     once = HostCore(load_scenario("circle"), info, duration_s=10.0, shadow=False)
     assert _frames_until_finished(once, [*steady, *(50.0 + k * 0.01 for k in range(200))]) is None
