@@ -218,6 +218,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
 
     report = {**asdict(injected), "rx_crc_failures": emu.counters.crc_failures,
               "rx_frames": emu.decoder.stats.frames, "rx_seq_gaps": emu.rx_seq.gaps,
+              "rx_seq_last": emu.rx_seq.last_in,
               "stale_commands": emu.counters.stale, "robot_time_s": emu.t}
     if args.json:
         print(json.dumps(report), flush=True)

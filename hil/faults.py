@@ -69,6 +69,10 @@ class Injected:
     frames_in: int = 0
     dropped_in: int = 0
     corrupted_in: int = 0
+    #: the host's frames dropped or garbled, by `label` (a fault on the last frames
+    #: cannot show as a gap at the robot: no frame follows it)
+    dropped_in_seqs: list[int] = field(default_factory=list)
+    corrupted_in_seqs: list[int] = field(default_factory=list)
     garbage_bytes: int = 0
     silenced_bytes: int = 0
 
@@ -148,9 +152,11 @@ class FaultyPort:
             inj.frames_in += 1
             if f.drop and self.rng.random() < f.drop:
                 inj.dropped_in += 1
+                inj.dropped_in_seqs.append(self.label(bytes(run)))
                 continue
             if f.corrupt and self.rng.random() < f.corrupt:
                 inj.corrupted_in += 1
+                inj.corrupted_in_seqs.append(self.label(bytes(run)))
                 run = flip_nonzero(run, self.rng)
             out += b"\x00" + run + b"\x00"
         return bytes(out)

@@ -46,8 +46,10 @@ def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
     assert len(lost) > 60 and len(garbled) > 30
     assert link["seq_gaps"] == len(lost)
     assert link["resyncs"] == len(garbled)
-    # host to robot: the same, counted by the emulator's own decoder
-    assert emu["rx_seq_gaps"] == emu["dropped_in"] + emu["corrupted_in"] > 30
+    # host to robot: the same (up to the last frame the robot saw), counted by the
+    # emulator's own decoder
+    faulted_in = [s for s in emu["dropped_in_seqs"] + emu["corrupted_in_seqs"] if s <= emu["rx_seq_last"]]
+    assert emu["rx_seq_gaps"] == len(faulted_in) > 30
     assert emu["rx_crc_failures"] == emu["corrupted_in"]
     print(f"\nsoak: robot->host {len(lost)} lost ({len(garbled)} garbled) injected, host counted {link['seq_gaps']} "
           f"gaps and {link['resyncs']} rejected; host->robot {emu['dropped_in']} dropped + {emu['corrupted_in']} "
