@@ -19,7 +19,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario, scenario_raw
+from twin.cli import add_output_args, finish_outputs, prepare_outputs, run_scenario, runnable_raw
 from twin.errors import ScenarioError, TwinError
 from twin.scenario import from_dict
 
@@ -305,7 +305,9 @@ def _stop_emulator(proc: subprocess.Popen | None) -> dict | None:
 def cmd_hil(args: argparse.Namespace) -> int:
     from .host import Host, HostOptions
 
-    raw = scenario_raw(args.scenario, _overrides(args), duration=args.duration)
+    # a disturbance of the scenario's that starts after the run's end is left out and
+    # said so, as in twin sim
+    raw, not_applied = runnable_raw(args.scenario, _overrides(args), duration=args.duration)
     scenario = from_dict(copy.deepcopy(raw))
     kind = _firmware_kind(args, scenario)
     if args.record is not None:
@@ -315,7 +317,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if args.in_place and not args.excite:
         raise ScenarioError("--in-place goes with --excite")
     if kind == "ros_arduino_bridge":
-        return _hil_text(args, raw, scenario)
+        return _hil_text(args, raw, scenario, not_applied)
     if args.gains is not None and len(args.gains) != 3:
         raise ScenarioError(f"--gains: the {kind} firmware takes kp,ki,kd (three numbers), got {len(args.gains)}")
     setpoints = None
@@ -342,8 +344,9 @@ def cmd_hil(args: argparse.Namespace) -> int:
                            passive=args.passive, record=Path(args.record) if args.record else None,
                            reconnect_s=args.reconnect, telemetry_timeout_s=args.telemetry_timeout_ms / 1e3,
                            shadow=not args.no_shadow,
-                           meta={"scenario": raw, "excite": {"duration_s": scenario.duration_s,
-                                                             "in_place": args.in_place} if args.excite else None})
+                           meta={"scenario": raw, "disturbances_not_applied": not_applied,
+                                 "excite": {"duration_s": scenario.duration_s, "in_place": args.in_place}
+                                 if args.excite else None})
         from .events import EventLines
 
         # each event a line on stderr as it happens (rate-limited), the totals in the summary
@@ -354,6 +357,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         raise
     t0 = time.perf_counter()
     result, report = _run_host(host, o, emu)
+    result.metrics["disturbances_not_applied"] = not_applied
     link = result.metrics["link"]
     if report is not None:
         link["emulator"] = report
@@ -384,7 +388,7 @@ def _run_host(host, o, emu) -> tuple:
     return result, _stop_emulator(emu)
 
 
-def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
+def _hil_text(args: argparse.Namespace, raw: dict, scenario, not_applied: list) -> int:
     """`twin hil --firmware ros_arduino_bridge`: the law driving a ROSArduinoBridge board."""
     from .rab_host import RabHost, RabHostOptions, as_rab
 
@@ -409,7 +413,8 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
         opts = RabHostOptions(port=port, duration_s=scenario.duration_s, gains=gains,
                               baudrate=None if args.baud == DEFAULT_BAUD else args.baud,
                               record=Path(args.record) if args.record else None, shadow=not args.no_shadow,
-                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0), meta={"scenario": raw})
+                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0),
+                              meta={"scenario": raw, "disturbances_not_applied": not_applied})
         host = RabHost(scenario, opts, sinks=[o.sink] if o.sink else [])
     except BaseException:
         o.abort()
@@ -417,6 +422,7 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario) -> int:
         raise
     t0 = time.perf_counter()
     result, _ = _run_host(host, o, emu)
+    result.metrics["disturbances_not_applied"] = not_applied
     link = result.metrics["link"]
     lines = [f"link: ROSArduinoBridge at {link['baud']} baud, {link['transactions']} transactions, reply median "
              f"{_ms(link['reply_ms_median'])}, p99 {_ms(link['reply_ms_p99'])}; control rate "
@@ -471,26 +477,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--out: the file name must end in .xml, got '{out}'")
     report = None
     if args.report:
-        from twin.outputs import prepare_out_dir
+        from twin.outputs import OutDir
 
-        report = prepare_out_dir(args.report)
-    recs, models = [], set()
-    for p in args.sessions:
-        path = Path(p)
-        if not path.is_file():
-            raise ScenarioError(f"session file {path} does not exist")
-        rec, sc = recording_from_session(path)
-        recs.append(rec)
-        models.add(sc.model)
-    model = args.model or (models.pop() if len(models) == 1 else None)
-    if model is None:
-        raise ScenarioError("the sessions ran different models; say which to fit with --model")
-    cal = calibrate(recs, model=model, params=names, fix_unidentifiable=not args.params)
-    written = write_calibrated(cal, out) if out is not None else []
-    if report is not None:
-        from .calibrate import write_report
+        report = OutDir.make(args.report)
+    try:
+        recs, models = [], set()
+        for p in args.sessions:
+            path = Path(p)
+            if not path.is_file():
+                raise ScenarioError(f"session file {path} does not exist")
+            rec, sc = recording_from_session(path)
+            recs.append(rec)
+            models.add(sc.model)
+        model = args.model or (models.pop() if len(models) == 1 else None)
+        if model is None:
+            raise ScenarioError("the sessions ran different models; say which to fit with --model")
+        cal = calibrate(recs, model=model, params=names, fix_unidentifiable=not args.params)
+        written = write_calibrated(cal, out) if out is not None else []
+        if report is not None:
+            from .calibrate import write_report
 
-        written += write_report(cal, recs, model, report)
+            written += write_report(cal, recs, model, report.path)
+    except BaseException:
+        if report is not None:
+            report.discard()  # a failed fit leaves no empty --report folder behind
+        raise
     if args.json:
         print(json.dumps({**cal.as_dict(), "written": [str(w) for w in written]}, indent=2))
     else:

@@ -99,7 +99,7 @@ def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
             break
         if out is not None:
             core.publish(sinks)
-    return _finish(core, sinks, last_t, truncated)
+    return _finish(core, sinks, last_t, truncated, meta)
 
 
 def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) -> tuple[HostCore, object, bool]:
@@ -143,12 +143,14 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) 
             break
         if out is not None:
             core.publish(sinks)
-    return _finish(core, sinks, last_t, truncated)
+    return _finish(core, sinks, last_t, truncated, meta)
 
 
-def _finish(core: HostCore, sinks, last_t: float, truncated: bool) -> tuple[HostCore, object, bool]:
+def _finish(core: HostCore, sinks, last_t: float, truncated: bool, meta: dict) -> tuple[HostCore, object, bool]:
     result = core.result(wall_time_s=last_t)
     m, n = result.metrics, core.rows
+    # what the live run left out of its scenario (a disturbance after its end), as it said
+    m["disturbances_not_applied"] = meta.get("disturbances_not_applied", [])
     held = float(core.log["t"][n - 1]) if n else 0.0
     if held < m["duration_s"] - 1.0 / core.control_rate_hz:
         # a file cut short holds less than the run was meant to last: say what it holds,

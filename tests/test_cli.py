@@ -295,6 +295,13 @@ def test_version_negative_values_and_summaries_that_name_their_windows(capsys):
     out = capsys.readouterr().out
     # a 5 s run has no "last 20 s"; a straight line tracked exactly reads 0, not 2.6e-13 mm
     assert "mean of the whole 5 s run" in out and "e-1" not in out and "lateral error |X2|, final" in out
+    # the block ends at 71.5 s, the robot is back under 5 cm about 1.2 s later and holds it 5 s
+    assert main(["sim", "lissajous", "--duration", "80"]) == 0
+    out = capsys.readouterr().out
+    assert "(before the wheel_block at 70 s)" in out and "back under 5 cm (held 5 s)" in out \
+        and "after it ended" in out
     assert main(["sim", "lissajous", "--duration", "74"]) == 0
     out = capsys.readouterr().out
-    assert "(before the wheel_block at 70 s)" in out and "back under 5 cm" in out and "after it ended" in out
+    # 2.5 s after the block ended is not long enough to have shown it recovered
+    assert any(ln.startswith("  wheel_block at 70 s: back under 5 cm (held 5 s)") and ln.endswith("never")
+               for ln in out.splitlines()), out

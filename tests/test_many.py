@@ -127,12 +127,13 @@ def test_bad_tune_and_sweep_input_is_one_line(capsys, args, words):
 
 
 def test_sweep_and_tune_tables_read_like_a_runs_summary(tmp_path, capsys):
-    assert main(["sweep", "lissajous", "--duration", "74", "--vary", "wheel_friction=0.5:1.0", "--samples", "2",
+    assert main(["sweep", "lissajous", "--duration", "80", "--vary", "wheel_friction=0.5:1.0", "--samples", "2",
                  "--chunk", "2"]) == 0
     out = capsys.readouterr().out
     for label, unit in (("lateral error |X2|, final", "mm"), ("path error, mean of the last 20 s", "mm"),
-                        ("on the path: within 5 cm from", "s"), ("wheel_block at 70 s: peak path error", "mm"),
-                        ("wheel_block at 70 s: back under 5 cm", "s after it ended"), ("saturated", "%"),
+                        ("on the path: within 5 cm (held 5 s) from", "s"),
+                        ("wheel_block at 70 s: peak path error", "mm"),
+                        ("wheel_block at 70 s: back under 5 cm (held 5 s)", "s after it ended"), ("saturated", "%"),
                         ("max wheel speed", "rad/s"), ("integral of |X2| over the run", "m s")):
         (line,) = [ln for ln in out.splitlines() if ln.startswith(f"  {label}  ")]
         cells = re.findall(r"(\S+) " + re.escape(unit) + r"(?=\s|$)", line[len(label) + 2:])
@@ -145,7 +146,7 @@ def test_sweep_and_tune_tables_read_like_a_runs_summary(tmp_path, capsys):
     assert "peak path error" not in out
     assert main(["tune", "circle", "--duration", "4", "--budget", "3", "--popsize", "2"]) == 0
     out = capsys.readouterr().out
-    for label in ("lateral error |X2|, mean of the whole 4 s run", "on the path: within 5 cm from",
+    for label in ("lateral error |X2|, mean of the whole 4 s run", "on the path: within 5 cm (held 5 s) from",
                   "integral of |X2| over the run", "max wheel speed"):
         assert any(ln.startswith(f"  {label}  ") for ln in out.splitlines()), (label, out)
     assert "abs(X2)" not in out and " mm" in out

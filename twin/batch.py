@@ -25,6 +25,7 @@ from __future__ import annotations
 import difflib
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -126,7 +127,9 @@ class BatchRun:
         self.timestep_s = cfg.timestep_s
         self.n_control = cfg.n_control
 
-    def run(self) -> BatchResult:
+    def run(self, progress: Callable[[float], None] | None = None) -> BatchResult:
+        """Run the robots to the scenario's end; `progress(fraction of the run)` every
+        100 control periods, as `Simulation.run` calls it."""
         wall0 = time.perf_counter()
         sc, cfg, p, n = self.scenario, self.config, self.params, self.n
         fw = make_firmware(self.fw_config, n=n)
@@ -153,6 +156,8 @@ class BatchRun:
             host.send(rec.wL_cmd, rec.wR_cmd, now_s=t)
             for j, v in enumerate(rec):
                 table[k, j] = v
+            if progress is not None and k % 100 == 0:
+                progress(k / (rows - 1))
             if k == rows - 1:
                 break
             plant.advance_steps(cfg.steps_per_control)

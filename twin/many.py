@@ -56,11 +56,12 @@ OBJECTIVES: dict[str, Callable] = {"iae_x2": objective_iae_x2, "converged_at": o
 
 
 def _run_chunk(raw: dict[str, Any], params: dict[str, list[float]], objective: str | None,
-               nthread: int) -> list[dict]:
-    """One batch: per robot, its metrics (and its objective when asked). Runs anywhere."""
+               nthread: int, progress: Callable[[float], None] | None = None) -> list[dict]:
+    """One batch: per robot, its metrics (and its objective when asked). Runs anywhere;
+    `progress` (local runs only) sees the fraction of the batch's run done."""
     sc = from_dict(copy.deepcopy(raw))
     batch = BatchRun(sc, {k: np.asarray(v) for k, v in params.items()}, nthread=nthread)
-    res = batch.run()
+    res = batch.run(progress)
     for m in res.metrics:
         m.pop("wall_time_s", None)
         m.pop("real_time_factor", None)
@@ -122,7 +123,8 @@ class Runner:
     def run(self, params: dict[str, np.ndarray], objective: str | None = None, *,
             progress: Callable[[float], None] | None = None) -> list[dict]:
         """Every robot's row, in the order of `params`. `progress(fraction of the robots
-        done)` is called as each chunk finishes (a chunk is one batch: no finer)."""
+        done)`: locally as each batch runs (the robots of a chunk advance together), on
+        Ray as each chunk finishes."""
         n = len(next(iter(params.values()))) if params else 1
         starts = list(range(0, n, self.chunk))
         chunks = [{k: [float(x) for x in np.asarray(v)[s:s + self.chunk]] for k, v in params.items()} for s in starts]
@@ -131,7 +133,8 @@ class Runner:
         if self.backend == "local":
             rows, done = [], 0
             for c, size in zip(chunks, sizes, strict=True):
-                rows += _run_chunk(self.raw, c, objective, self.nthread)
+                within = None if progress is None else (lambda f, d=done, s=size: progress((d + f * s) / n))
+                rows += _run_chunk(self.raw, c, objective, self.nthread, within)
                 done += size
                 if progress is not None:
                     progress(done / n)

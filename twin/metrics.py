@@ -9,12 +9,14 @@ next to the virtual robot.
 
 Definitions (all times in s, distances in m):
 - `converged_at_s[thr]`: the first time after which the path error stays below `thr`
-  until the first disturbance starts, or the end; 0 if it never exceeds it; null if it
-  is still above at that point.
+  until the first disturbance starts, or the end, for at least `HOLD_S`; the first
+  sample's time if it never exceeds it; null if it is still above at that point, or
+  went under too late to have held for `HOLD_S` (a 20 s run that goes under 2 cm at
+  19.97 s has not shown that it converged).
 - per disturbance: `rho_before_m` and `path_error_before_m` at its start; the peaks
   from its start to the next disturbance's start (or the end); `recovered_after_s`, the
   time from its end until the path error falls below 0.05 m and stays there until the
-  next disturbance starts or the run ends (null if never).
+  next disturbance starts or the run ends, for at least `HOLD_S` (null if never).
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ from .record import RunRecord
 
 CONVERGENCE_THRESHOLDS_M = (0.1, 0.05, 0.02)
 RECOVERY_THRESHOLD_M = 0.05
+#: how long the error must stay under a threshold for the time it went under to count:
+#: five of the paper's 1 s-scale transients (its wheel block lasts seconds), a twelfth
+#: of its 60 s convergence
+HOLD_S = 5.0
 _VERTEX_SPACING_M = 1e-3
 
 
@@ -97,10 +103,13 @@ def path_error(points: np.ndarray, poly: np.ndarray, *, tree: cKDTree | None = N
 class _StaysBelow:
     """The first time after which `err` stays below `thr` (to the end of what it is fed),
     fed in time order in any chunks: the time of the first sample of the run fed if
-    none is ever at or above it, None if the last one fed is."""
+    none is ever at or above it; None if the last one fed is, or if it went under less
+    than `hold_s` before the last sample."""
 
-    def __init__(self, thr: float) -> None:
+    def __init__(self, thr: float, hold_s: float = HOLD_S) -> None:
         self.thr = thr
+        self.hold_s = hold_s
+        self.last: float | None = None
         self.first: float | None = None
         self.ever_above = False
         self.pending = False  # the last sample fed was at or above thr
@@ -111,6 +120,7 @@ class _StaysBelow:
             return
         if self.first is None:
             self.first = float(t[0])
+        self.last = float(t[-1])
         above = np.nonzero(err >= self.thr)[0]
         if len(above):
             self.ever_above = True
@@ -122,7 +132,11 @@ class _StaysBelow:
             self.since = float(t[0])
 
     def result(self) -> float | None:
-        return self.first if not self.ever_above else self.since
+        if not self.ever_above:
+            return self.first  # under all along: however short the window, it held it
+        if self.since is None or self.last - self.since < self.hold_s - 1e-9:
+            return None
+        return self.since
 
 
 def _f(x) -> float | None:

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from .metrics import HOLD_S, RECOVERY_THRESHOLD_M
+
 
 def fmt(v: Any, unit: str = "", *, zero: float = 0.0) -> str:
     """A figure for a summary: 4 significant digits; below `zero` (what the measurement
@@ -62,7 +64,7 @@ def describe(name: str, *, duration_s: float,
     (kind, start_s) in the order of the metrics' list."""
     w = window(duration_s)
     if name.startswith("converged_at_s."):
-        return f"on the path: within {float(name.split('.', 1)[1]) * 100:g} cm from", seconds
+        return f"on the path: within {float(name.split('.', 1)[1]) * 100:g} cm (held {HOLD_S:g} s) from", seconds
     if name.startswith("disturbances."):
         _, i, key = name.split(".", 2)
         kind, start = disturbances[int(i)]
@@ -70,7 +72,7 @@ def describe(name: str, *, duration_s: float,
         if key == "peak_path_error_m":
             return f"{at}: peak path error", mm
         if key == "recovered_after_s":
-            return f"{at}: back under 5 cm", after_end
+            return f"{at}: back under {RECOVERY_THRESHOLD_M * 100:g} cm (held {HOLD_S:g} s)", after_end
     fixed: dict[str, tuple[str, Callable[[float | None], str]]] = {
         "lateral_error_final_m": ("lateral error |X2|, final", mm),
         "lateral_error_mean_last_20s_m": (f"lateral error |X2|, mean of the {w}", mm),
