@@ -39,8 +39,6 @@ from .model import Robot
 
 #: model fields a batch may vary per robot, and what each writes
 MODEL_PARAMS = ("chassis_mass_kg", "wheel_friction", "motor_resistance_ohm")
-#: the most robots a batch keeps one MjData each for (about 0.2 MB a robot)
-PERSISTENT_MAX = 1024
 
 
 class Plant:
@@ -128,11 +126,10 @@ class Plant:
         unknown = set(params) - set(MODEL_PARAMS)
         if unknown:
             raise ValueError(f"unknown model parameter {sorted(unknown)[0]!r}; known: {', '.join(MODEL_PARAMS)}")
-        # one MjData per robot (persistent): a call then steps each robot in place where the
-        # shared pool copies every robot's state in and out, 7 % of the step time at 5 steps a
-        # call (64 robots, the hypotrochoid). A robot costs about 0.2 MB that way (measured:
-        # 256 robots, 44 MB of RSS), so past PERSISTENT_MAX robots the pool shares
-        b = mujoco.batch.Batch(base, nsim=n, nthread=max(1, min(nthread, n)), persistent=n <= PERSISTENT_MAX)
+        # the shared pool of MjData (not persistent=True): measured on a quiet machine, one
+        # MjData per robot stepped the 64-robot hypotrochoid 2-3 % slower (twin bench's batch,
+        # 0.80 against 0.82 of mujoco.batch alone)
+        b = mujoco.batch.Batch(base, nsim=n, nthread=max(1, min(nthread, n)))
         mass = params.get("chassis_mass_kg")
         if mass is not None and not np.all(mass == base.body_mass[r.chassis_body]):
             b.expand("body_mass")[:, r.chassis_body] = mass
