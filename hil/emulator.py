@@ -187,6 +187,8 @@ class Emulator:
                              f"for {fw_rate:g} Hz")
         self.config = cfg
         self.firmware = make_firmware(cfg.firmware)
+        c = self.firmware.config
+        self._boot_gains = (c.kp, c.ki, c.kd)  # what a reboot brings back: SET_GAINS lives in RAM
         self.plant = Plant(self.robot, self.firmware, seed=sc.seed)
         self.telemetry_rate_hz = tel_rate
         self.ticks_per_telemetry = every
@@ -292,6 +294,7 @@ class Emulator:
             # the encoders' hardware counters restart with the chip; the wheels are where they were
             self._count_base = (fw.counts[0], fw.counts[1])  # the firmware holds the plant's own counts
             fw.reset()
+            fw.set_gains(*self._boot_gains)  # as the C core's fw_init: gains set over the link do not survive
             self.clock_offset_s = -t
             self.streaming = False  # a fresh firmware streams from the first HELLO
             self.last_cmd_seq = None
