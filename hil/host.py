@@ -717,9 +717,10 @@ class Host:
                                "stale_commands": m.stale_commands}
         if w.stale_prev is not None and m.stale_commands != w.stale_prev:
             w.stale_rising += 1
-            if w.stale_rising >= 5:
+            if w.stale_rising >= 5 and not self.opt.passive:
                 # our COMMANDs keep reading as old: the robot's window is off (a garbled
-                # frame with a far-ahead seq got through); HELLO resets it
+                # frame with a far-ahead seq got through); HELLO resets it. A passive host
+                # sends no COMMANDs: the stale ones are another driver's, not its to fix
                 self.link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
                 self._event("rehello", "the robot keeps rejecting commands as stale; sent HELLO")
                 w.stale_rising = 0
