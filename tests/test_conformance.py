@@ -37,7 +37,9 @@ class CRobot:
             self.fw = CFirmware(model_config(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
         except CFirmwareUnavailable as e:
             pytest.skip(f"{e} (.ci/run installs it)")
+        self._make = lambda: CFirmware(model_config(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
         self.k = 0
+        self.k_boot = 0  # the tick the board last booted at: its clock counts from there
         self._pending = bytearray()
         self._out = bytearray()
 
@@ -46,7 +48,7 @@ class CRobot:
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
-            t = self.k * DT
+            t = (self.k - self.k_boot) * DT
             if self._pending:
                 self.fw.receive(bytes(self._pending), now_s=t)
                 self._pending.clear()
@@ -57,6 +59,15 @@ class CRobot:
     def received(self) -> bytes:
         out, self._out = bytes(self._out), bytearray()
         return out
+
+    def rx_reasons(self) -> dict[str, int]:
+        """The receiver's drops by reason (hil.protocol.DecoderStats's names)."""
+        return dict(self.fw.rx_stats)
+
+    def reboot(self) -> None:
+        """A board's reset: fw_init again, what its main() runs at power-up."""
+        self.fw = self._make()
+        self.k_boot = self.k
 
     def close(self) -> None:
         pass
@@ -94,6 +105,7 @@ class PyRobot:
             # Emulator.run's tick body: the port, the plant, TELEMETRY on telemetry ticks
             emu._service_port(t)
             emu.plant.tick(t)
+            emu._robot_faults(t)  # a reboot(), when asked for
             if emu.streaming and self.k % emu.ticks_per_telemetry == 0:
                 emu._send_telemetry(t)
             self._drain(0.0)
@@ -103,6 +115,18 @@ class PyRobot:
         self._drain(0.05)
         out, self._out = bytes(self._out), bytearray()
         return out
+
+    def rx_reasons(self) -> dict[str, int]:
+        return self.emu.decoder.stats.as_dict()
+
+    def reboot(self) -> None:
+        """The emulator's own reboot fault (EmulatorOptions.reboot_at_s), due now."""
+        from dataclasses import replace
+
+        emu = self.emu
+        assert emu.armed_at_s is not None, "the emulator's reboot fault runs on the time since arming"
+        emu.options = replace(emu.options, reboot_at_s=0.0)
+        emu._robot_faults(emu.t)
 
     def close(self) -> None:
         os.close(self.fd)
@@ -466,13 +490,144 @@ def r_robot_to_host_types_are_ignored(robot):
     assert all(isinstance(f.message, P.Telemetry) for f in tel) and tel[-1].message.crc_failures == before
 
 
+def r_seq_spans_types_and_survives_hello(robot):
+    """“One counter numbers every frame the robot sends, whatever its type, and HELLO
+    does not restart it”: INFO, TELEMETRY, GAINS_ACK, PONG and a second INFO in one count."""
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+    robot.step(3)
+    robot.send(P.encode(P.SetGains(0.02, 0.2, 0.0), 1) + P.encode(P.Ping(token=9), 2))
+    robot.step(3)
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 3))
+    robot.step(3)
+    got = frames(robot)
+    kinds = {type(f.message) for f in got}
+    assert {P.Info, P.Telemetry, P.GainsAck, P.Pong} <= kinds
+    assert [f.seq for f in got] == list(range(len(got)))
+    second_info = [f for f in got if isinstance(f.message, P.Info)][1]
+    assert second_info.seq > 0  # a restart on HELLO would have made it 0 again
+
+
+def r_mid_session_hello(robot):
+    """“A HELLO in mid-session is answered like the first: INFO again, last_command_seq
+    back to 0. It does not disarm, and it does not feed the watchdog”"""
+    hello(robot)
+    _cmd(robot, 3.0, 3.0, P.ENABLE | P.ARM, 500)
+    robot.step()
+    last_k = robot.k - 1
+    robot.step(EVERY * 2)
+    assert telemetry(robot)[-1].status & P.STATUS_ARMED
+    info = hello(robot)  # exactly one INFO, with the same settings
+    assert info.layout_hash == P.LAYOUT_HASH and info.watchdog_ms == 200
+    robot.step(EVERY)
+    t = telemetry(robot)[-1]
+    assert t.status & P.STATUS_ARMED and t.last_command_seq == 0 and t.duty_left != 0.0
+    tel = []
+    for _ in range(8):  # HELLOs every 5 ticks and no COMMAND: the watchdog trips on time
+        robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+        robot.step(5)
+        tel += telemetry(robot)
+    k = next(round(t.robot_time_us * 1e-6 / DT) for t in tel if t.status & P.STATUS_WATCHDOG)
+    assert k == last_k + 41 + (last_k + 41) % EVERY, (k, last_k)
+
+
+def r_foreign_hash_hello_starts_a_session(robot):
+    """“A HELLO whose layout_hash is not the robot's own starts a session all the same”"""
+    robot.step(4)
+    assert frames(robot) == []
+    robot.send(P.encode(P.Hello(layout_hash=0x12345678), 0))
+    robot.step(EVERY * 3)
+    got = [f.message for f in frames(robot)]
+    assert isinstance(got[0], P.Info) and got[0].layout_hash == P.LAYOUT_HASH
+    assert len([m for m in got if isinstance(m, P.Telemetry)]) == 3
+
+
+def r_short_is_counted_after_decoding(robot):
+    """“shorter than 6 bytes” is the decoded body's length, counted with the wrong
+    lengths: a 5-byte body is 6 bytes of COBS; a 6-byte body fails its CRC instead."""
+    hello(robot)
+    before = _drops(robot)
+    reasons = robot.rx_reasons()
+    robot.send(b"\x00" + cobs.encode(b"\x01\x12\x03\x00\x07") + b"\x00")  # 5 bytes decoded, 7 encoded
+    robot.step(EVERY)
+    after = robot.rx_reasons()
+    assert after["bad_length"] == reasons["bad_length"] + 1 and after["crc_failures"] == reasons["crc_failures"]
+    robot.send(b"\x00" + cobs.encode(b"\x01\x12\x03\x00\x07\x08") + b"\x00")  # 6 bytes: long enough
+    robot.step(EVERY)
+    last = robot.rx_reasons()
+    assert last["bad_length"] == after["bad_length"] and last["crc_failures"] == after["crc_failures"] + 1
+    assert telemetry(robot)[-1].crc_failures == before + 2
+
+
+def r_oversize_is_one_drop(robot):
+    """“A run of more than 64 bytes ... is counted once, in crc_failures, however long it
+    is”: 64 bytes is decoded (and fails), 65 and 300 are oversize."""
+    hello(robot)
+    before = _drops(robot)
+    reasons = robot.rx_reasons()
+    robot.send(b"\x00" + bytes([0x40]) + bytes(range(1, 64)) + b"\x00")  # 64 bytes, valid COBS
+    robot.step(EVERY)
+    r64 = robot.rx_reasons()
+    assert r64["oversize"] == reasons["oversize"] and r64["crc_failures"] == reasons["crc_failures"] + 1
+    robot.send(b"\x00" + bytes([0x41]) + bytes(range(1, 65)) + b"\x00")  # 65
+    robot.send(b"\x00" + b"\x05" * 300 + b"\x00")
+    robot.step(EVERY)
+    r = robot.rx_reasons()
+    assert r["oversize"] == reasons["oversize"] + 2
+    assert telemetry(robot)[-1].crc_failures == before + 3
+
+
+def r_streaming_does_not_stop(robot):
+    """“Once started, TELEMETRY does not stop for a host gone quiet, nor for the
+    watchdog: only a reset of the robot ends it”"""
+    hello(robot)
+    _cmd(robot, 1.0, 1.0, P.ENABLE | P.ARM, 1)
+    robot.step(EVERY)
+    frames(robot)
+    robot.step(1000)  # 5 s of silence from the host, past its watchdog many times over
+    tel = telemetry(robot)
+    assert len(tel) == 1000 // EVERY and tel[-1].status & P.STATUS_WATCHDOG
+
+
+def r_clock_from_boot(robot):
+    """“robot_time_us counts from the robot's boot, not from HELLO”"""
+    robot.step(51)  # 0.255 s after boot, before any HELLO
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+    robot.step(EVERY)
+    (first, *_) = telemetry(robot)
+    assert first.robot_time_us >= 51 * DT * 1e6 - 1
+
+
+def r_reset_starts_afresh(robot):
+    """“After a reset the robot is as at power-up: silent until a HELLO, disarmed, its
+    clock, its encoder counters and its frame seq from 0, the boot gains in force”"""
+    hello(robot)
+    robot.send(P.encode(P.SetGains(0.02, 0.2, 0.0), 1))
+    _cmd(robot, 2.0, 2.0, P.ENABLE | P.ARM, 2)
+    robot.step(40)
+    t = telemetry(robot)[-1]
+    assert t.status & P.STATUS_ARMED and t.robot_time_us >= 39 * DT * 1e6
+    robot.reboot()
+    robot.step(10)
+    assert frames(robot) == []
+    robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))
+    robot.step(EVERY * 2)
+    got = frames(robot)
+    assert got[0].seq == 0 and isinstance(got[0].message, P.Info)
+    assert got[0].message.kp == pytest.approx(0.0127) and got[0].message.ki == pytest.approx(0.1573)
+    tel = [f.message for f in got if isinstance(f.message, P.Telemetry)]
+    assert tel[0].robot_time_us <= 12 * DT * 1e6 and not tel[0].status & P.STATUS_ARMED
+    assert tel[0].last_command_seq == 0 and tel[0].stale_commands == 0
+
+
 RULES = [r_frames_before_hello_none, r_hello_info, r_hello_hash_not_checked,
          r_last_command_seq_zero_before_any_command, r_streaming_every_n_ticks_with_the_ticks_time,
          r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
          r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
          r_hello_resets_the_window, r_watchdog, r_watchdog_only_while_armed, r_stale_does_not_feed_the_watchdog,
          r_latch, r_arm_without_enable, r_enable_only_to_a_disarmed_robot_is_applied, r_range, r_set_gains,
-         r_robot_to_host_types_are_ignored]
+         r_robot_to_host_types_are_ignored, r_seq_spans_types_and_survives_hello, r_mid_session_hello,
+         r_foreign_hash_hello_starts_a_session, r_short_is_counted_after_decoding, r_oversize_is_one_drop,
+         r_streaming_does_not_stop, r_clock_from_boot, r_reset_starts_afresh]
 
 #: where hil/emulator.py departs from the document, as found by these checks
 #: rules where the Python emulator departs from the document (none today; a case here
@@ -525,3 +680,84 @@ def test_the_emulators_info_is_the_documents_example_byte_for_byte():
     finally:
         robot.close()
     assert got.startswith(wire), (got.hex(" "), wire.hex(" "))
+
+
+class _BackloggedRobot:
+    """A robot on a pty that, on HELLO, first sends what a relay (socat) still held from
+    the previous session: ARMED TELEMETRY with a far clock and rising stale_commands,
+    then its INFO, then fresh TELEMETRY at 100 Hz. It records every frame the host sends."""
+
+    STALE = 410  # what one session through a socat pair received
+
+    def __init__(self) -> None:
+        import threading
+
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        self._slave = slave
+        self.got: list[P.Frame] = []
+        self._seq = P.SeqCounter()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _send(self, m: P.Message) -> None:
+        os.write(self.master, P.encode(m, self._seq.take()))
+
+    def _run(self) -> None:
+        import time
+
+        dec, streaming, k, stale_n = P.Decoder(), False, 0, 0
+        next_t = time.monotonic()
+        while not self._stop:
+            if select.select([self.master], [], [], 0.002)[0]:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    return
+                for f in dec.feed(data):
+                    self.got.append(f)
+                    if isinstance(f.message, P.Hello) and not streaming:
+                        for i in range(self.STALE):  # the old session's frames, still in the relay
+                            self._send(P.Telemetry(robot_time_us=50_000_000 + 10_000 * i, status=P.STATUS_ARMED,
+                                                   last_command_seq=9000, stale_commands=i))
+                        self._send(P.Info(layout_hash=P.LAYOUT_HASH, encoder_cpr=6400, firmware_rate_hz=200,
+                                          telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0,
+                                          wheel_limit_rad_s=9.9, supply_voltage_v=12.0))
+                        streaming = True
+                    elif isinstance(f.message, P.Ping):
+                        self._send(P.Pong(token=f.message.token, robot_time_us=10_000 * k))
+            if streaming and time.monotonic() >= next_t:
+                # a driver elsewhere whose COMMANDs read as stale: stale_commands rises
+                stale_n += 1
+                self._send(P.Telemetry(robot_time_us=10_000 * k, stale_commands=stale_n))
+                k += 1
+                next_t += 0.01
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(timeout=2)
+        os.close(self.master)
+        os.close(self._slave)
+
+
+def test_the_host_ignores_frames_before_info_and_a_passive_host_sends_no_command():
+    """“the host ignores every frame that arrives before an INFO” and “twin hil --passive
+    sends HELLO, SET_GAINS only if given --gains, and the PINGs of step 4; never a
+    COMMAND”: the real host (hil.host.Host, as `twin hil --passive` runs it) against a
+    robot whose first answer to HELLO is 410 stale frames of the run before."""
+    from hil.host import Host, HostOptions
+    from twin.scenario import load_scenario
+
+    robot = _BackloggedRobot()
+    try:
+        host = Host(load_scenario("line"), HostOptions(port=robot.path, duration_s=1.0, passive=True))
+        host.run()
+    finally:
+        robot.close()
+    core = host.core
+    times = core.log["robot_time_s"][: core.rows]
+    assert core.rows > 20 and max(times) < 10.0, (core.rows, max(times))  # no stale frame reached the core
+    sent = [type(f.message) for f in robot.got]
+    assert sent == [P.Hello] + [P.Ping] * 5, sent  # no COMMAND, and no HELLO for others' stale COMMANDs
