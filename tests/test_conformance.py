@@ -761,3 +761,28 @@ def test_the_host_ignores_frames_before_info_and_a_passive_host_sends_no_command
     assert core.rows > 20 and max(times) < 10.0, (core.rows, max(times))  # no stale frame reached the core
     sent = [type(f.message) for f in robot.got]
     assert sent == [P.Hello] + [P.Ping] * 5, sent  # no COMMAND, and no HELLO for others' stale COMMANDs
+
+
+def test_the_conformance_list_names_tests_that_exist():
+    """docs/protocol.md's Conformance section: every `file::function` it names is a
+    function defined at the top of that file, and every r_ rule there is in RULES (so it
+    runs on both robots); and every rule in RULES is listed, so the list cannot rot."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "protocol.md").read_text()
+    section = text.split("\n## Conformance\n", 1)[1].split("\n## ", 1)[0]
+    items = re.findall(r"^\d+\. ", section, re.M)
+    named = re.findall(r"`(tests/[\w/]+\.py)::(\w+)`", section)
+    assert len(items) >= 20 and len(named) >= len(items), (len(items), len(named))
+    defined: dict[str, set[str]] = {}
+    for path, func in named:
+        if path not in defined:
+            tree = ast.parse((root / path).read_text())
+            defined[path] = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+        assert func in defined[path], f"{path}::{func} is named in docs/protocol.md but not defined"
+    rules = {r.__name__ for r in RULES}
+    listed = {f for p, f in named if p == "tests/test_conformance.py" and f.startswith("r_")}
+    assert listed <= rules, listed - rules
+    assert rules <= listed, f"rules not in the Conformance section: {sorted(rules - listed)}"
