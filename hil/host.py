@@ -31,6 +31,7 @@ import contextlib
 import math
 import statistics
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -46,7 +47,7 @@ from twin.model import load_robot
 from twin.plant import Plant
 from twin.record import COLUMNS, RunRecord
 from twin.scenario import Scenario
-from twin.sim import RELEASE_LAG, Result
+from twin.sim import Result
 from twin.step import ControlParams, ControlState, Observation, control_step, count_delta
 
 from . import protocol as P
@@ -205,7 +206,6 @@ class HostCore:
             source=source)
         self.record.gains.update({k: f32_round(v) for k, v in self.record.gains.items()})
         self.log = self.record.log
-        self._released = 0  # rows of a long session let go of (RunRecord.release)
         self.t0_s: float | None = None
         self._last: RobotSample | None = None
         self._last_host_s = 0.0
@@ -329,10 +329,7 @@ class HostCore:
                          sx, sy, sth, swl, swr, math.hypot(sx - rec.x, sy - rec.y), swl - wl_m, swr - wr_m,
                          float(dcl) - self._count0[0], float(dcr) - self._count0[1])
         run.append((*rec, *extra))
-        if run.on_disk and run.rows - self._released > RELEASE_LAG:
-            # a long session lets the rows behind it leave RAM (twin.record.RAM_ROWS)
-            run.release(self._released, run.rows - RELEASE_LAG // 2)
-            self._released = run.rows - RELEASE_LAG // 2
+        run.let_go_behind()  # a long session's rows leave RAM behind it (twin.record.RAM_ROWS)
         return rec.wL_cmd, rec.wR_cmd
 
     def _clock_ok(self, smp: RobotSample, host_time_s: float) -> bool:
@@ -431,6 +428,19 @@ class HostCore:
         if not aligned:
             fw.command(wl, wr, now_s=t)
         return sx, sy, sth, swl, swr, scl, scr
+
+    def drive(self, loop: Callable[[], None], *, sinks: Sequence, wall0: float,
+              link: Callable[[], dict[str, Any]]) -> Result:
+        """A host's run around its dialect's `loop`: the sinks start, the loop runs, the
+        result carries the link's statistics, the sinks finish."""
+        for s in sinks:
+            s.on_start(self.record)
+        loop()
+        result = self.result(wall_time_s=time.perf_counter() - wall0)
+        result.metrics["link"] = link()
+        for s in sinks:
+            s.on_finish(self.record, result)
+        return result
 
     def result(self, *, wall_time_s: float) -> Result:
         run = self.record
@@ -627,15 +637,8 @@ class Host:
             if opt.gains is not None:
                 self._set_gains(*opt.gains)
             self._ping(5)
-            for s in self.sinks:
-                s.on_start(core.record)
-            self._loop(core)
-            wall = time.perf_counter() - self._perf0
-            result = core.result(wall_time_s=wall)
-            result.metrics["link"] = self._link_summary()
-            for s in self.sinks:
-                s.on_finish(core.record, result)
-            return result
+            return core.drive(lambda: self._loop(core), sinks=self.sinks, wall0=self._perf0,
+                              link=self._link_summary)
         finally:
             self._shutdown()
 

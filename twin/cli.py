@@ -203,8 +203,7 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
     written = []
     rec = result.record
     if o.out is not None:
-        write_outputs(o.out, result.metrics, result.log, rows,
-                      chunks=rec.chunks() if rec is not None and rec.on_disk else None)
+        write_outputs(o.out, result.metrics, result.log, rows, chunks=rec.chunks() if rec is not None else None)
         written += [o.out / "metrics.json", o.out / "timeseries.csv"]
     if o.plot is not None:
         from .plot import save_summary_png

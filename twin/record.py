@@ -90,6 +90,9 @@ COLUMNS: tuple[str, ...] = Record._fields
 #: pages the run releases behind it as it goes (`RunRecord.release`), so that its memory
 #: does not grow with its duration: a 24-hour run's 2.6 GB table lives on disk
 RAM_ROWS = 1 << 16
+#: rows a long run keeps in RAM behind its last one (1 min 22 s at 100 Hz): every sink
+#: has read them long since, and one that reads them again pages them back in
+RELEASE_LAG = 8192
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,7 @@ class RunRecord:
     source: str = "sim"
     rows: int = 0
     log: dict[str, np.ndarray] = field(init=False)
+    _released: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.log = {c: self.table[:, i] for i, c in enumerate(self.columns)}
@@ -163,6 +167,14 @@ class RunRecord:
         b = hi * row // mmap.PAGESIZE * mmap.PAGESIZE
         if b > a:
             mm.madvise(mmap.MADV_DONTNEED, a, b - a)
+
+    def let_go_behind(self) -> None:
+        """A memory-mapped table: release the rows more than RELEASE_LAG behind the last
+        one, so a run's RAM does not grow as it goes. Cheap to call every row."""
+        if self.on_disk and self.rows - self._released > RELEASE_LAG:
+            upto = self.rows - RELEASE_LAG // 2
+            self.release(self._released, upto)
+            self._released = upto
 
     def chunks(self, size: int = RAM_ROWS // 4):
         """(lo, hi) over the recorded rows, releasing each chunk's pages once the caller

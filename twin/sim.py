@@ -37,9 +37,6 @@ from .step import ControlState, Observation, References, control_step
 
 __all__ = ["COLUMNS", "Result", "Simulation", "Sink"]
 
-#: rows a long run keeps in RAM behind the current one (1 min 22 s at 100 Hz)
-RELEASE_LAG = 8192
-
 
 class Sink(Protocol):
     def on_start(self, run: RunRecord) -> None: ...
@@ -113,9 +110,8 @@ class Simulation:
         # many tuples costs half of converting each row alone
         block: list[tuple] | None = [] if not sinks else None
         block_start = 0
-        # a long run lets the rows behind it leave RAM as it goes (every sink has read
-        # them long since; one that reads them again pages them back in)
-        on_disk, released = run.on_disk, 0
+        # a long run lets the rows behind it leave RAM as it goes
+        on_disk = run.on_disk
         rate, n_control, spc = cfg.control_rate_hz, self.n_control, cfg.steps_per_control
         measured, duty = fw.measured_rad_s, fw.duty
         readings, advance, at = pl.readings, pl.advance_steps, refs.at
@@ -131,9 +127,6 @@ class Simulation:
                 run.rows = k + 1
                 for s in sinks:
                     s.on_step(run, k)
-                if on_disk and k - released > RELEASE_LAG:
-                    run.release(released, k - RELEASE_LAG // 2)
-                    released = k - RELEASE_LAG // 2
             else:
                 block.append(rec)
                 if len(block) == 256 or k == n_control:
@@ -141,9 +134,8 @@ class Simulation:
                     block.clear()
                     block_start = k + 1
                     run.rows = k + 1
-                    if on_disk and k - released > RELEASE_LAG:
-                        run.release(released, k - RELEASE_LAG // 2)
-                        released = k - RELEASE_LAG // 2
+            if on_disk:
+                run.let_go_behind()
             if progress is not None and k % 100 == 0:
                 progress(t / sc.duration_s)
             if k == n_control:
