@@ -356,8 +356,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         _stop_emulator(emu)
         raise
     t0 = time.perf_counter()
-    result, report = _run_host(host, o, emu)
-    result.metrics["disturbances_not_applied"] = not_applied
+    result, report = _run_host(host, o, emu, not_applied)
     link = result.metrics["link"]
     if report is not None:
         link["emulator"] = report
@@ -375,16 +374,18 @@ def cmd_hil(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_host(host, o, emu) -> tuple:
+def _run_host(host, o, emu, not_applied: list) -> tuple:
     """Run a host of either dialect; on any failure the outputs are aborted (a recording
     keeps its partial name) and the emulator this command started is stopped. Returns
-    the result and the emulator's report."""
+    the result (with the scenario's disturbances left out, `not_applied`) and the
+    emulator's report."""
     try:
         result = host.run()
     except BaseException:
         o.abort()
         _stop_emulator(emu)
         raise
+    result.metrics["disturbances_not_applied"] = not_applied
     return result, _stop_emulator(emu)
 
 
@@ -421,8 +422,7 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario, not_applied: list) 
         _stop_emulator(emu)
         raise
     t0 = time.perf_counter()
-    result, _ = _run_host(host, o, emu)
-    result.metrics["disturbances_not_applied"] = not_applied
+    result, _ = _run_host(host, o, emu, not_applied)
     link = result.metrics["link"]
     lines = [f"link: ROSArduinoBridge at {link['baud']} baud, {link['transactions']} transactions, reply median "
              f"{_ms(link['reply_ms_median'])}, p99 {_ms(link['reply_ms_p99'])}; control rate "

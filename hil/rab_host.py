@@ -108,14 +108,9 @@ class RabHost:
                     raise HilInputError(f"gains: {e}") from None
                 core.set_gains(**dict(zip(("kp", "kd", "ki", "ko"), opt.gains, strict=True)))
             self.client.reset_encoders()
-            for s in self.sinks:
-                s.on_start(core.record)
-            self._loop(core, SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=fw.host_carry))
-            result = core.result(wall_time_s=time.perf_counter() - self._perf0)
-            result.metrics["link"] = self._link_summary()
-            for s in self.sinks:
-                s.on_finish(core.record, result)
-            return result
+            to_ticks = SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=fw.host_carry)
+            return core.drive(lambda: self._loop(core, to_ticks), sinks=self.sinks, wall0=self._perf0,
+                              link=self._link_summary)
         finally:
             self._shutdown()
 
