@@ -92,23 +92,18 @@ class Trajectory:
         cache = self.__dict__.get("_segments")
         if cache is None:
             # object.__setattr__: the frozen dataclasses below keep this cache all the same
-            cache = {"anchors": [], "grids": {}}
+            cache = {"ends": [], "grids": {}}
             object.__setattr__(self, "_segments", cache)
-        grids, anchors = cache["grids"], cache["anchors"]
-        if i in grids:
-            return grids[i]
-        for j in range(len(anchors), i + 1):  # each segment starts where the last one ended
-            start = None if j == 0 else anchors[j - 1][1]
-            g, th = self._build_segment(j, start)
-            anchors.append((th[0], th[-1]))
-            grids[j] = (g, th)
-            while len(grids) > self._KEEP_SEGMENTS:
-                del grids[min(grids)]
+        grids, ends = cache["grids"], cache["ends"]
         if i not in grids:
-            g, th = self._build_segment(i, anchors[i - 1][1] if i else None)
-            grids[i] = (g, th)
-            while len(grids) > self._KEEP_SEGMENTS:
-                del grids[min(k for k in grids if k != i)]
+            # each segment starts where the last one ended: the first time, built in order
+            for j in range(min(len(ends), i), i + 1):
+                g, th = self._build_segment(j, ends[j - 1] if j else None)
+                if j == len(ends):
+                    ends.append(th[-1])
+                grids[j] = (g, th)
+                while len(grids) > self._KEEP_SEGMENTS:
+                    del grids[min(k for k in grids if k != j)]
         return grids[i]
 
     def _build_segment(self, i: int, start: float | None) -> tuple[np.ndarray, np.ndarray]:
