@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
+import shutil
 import signal
 import struct
 import subprocess
@@ -15,6 +16,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hil import protocol as P
 from hil.link import Link
@@ -180,11 +182,13 @@ def emulator(*args: str, port: str | None = None, firmware: str | None = None):
         proc.stderr.close()
 
 
+#: the tests that join two ptys with socat (the reconnect test cuts and restores it)
+needs_socat = pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed (.ci/run installs it)")
+
+
 def needs_firmware(firmware: str) -> None:
     """Skip, saying why, where the C firmware cannot be built (no cc)."""
     if firmware == "c":
-        import pytest
-
         from hil.cfirmware import CFirmwareUnavailable, load_library
 
         try:

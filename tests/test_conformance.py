@@ -5,8 +5,6 @@ ticks and bytes out, so the same check runs on:
 - `c`: the C reference firmware (`hil.cfirmware.CFirmware`), skipped without a compiler;
 - `python`: `hil.emulator.Emulator` with its MuJoCo plant, over its real pty, stepped one
   firmware tick at a time (the body of its run loop, so no wall clock is involved).
-Where the Python emulator departs from the document, its case is a strict xfail naming
-the departure: fixing the emulator turns it into a failure that asks for the mark to go.
 """
 
 from __future__ import annotations
@@ -20,6 +18,7 @@ import tty
 
 import pytest
 from cobs import cobs
+from helpers import needs_firmware
 
 from hil import protocol as P
 
@@ -30,13 +29,11 @@ DT = 1.0 / RATE_HZ
 
 class CRobot:
     def __init__(self) -> None:
-        from hil.cfirmware import CFirmware, CFirmwareUnavailable
+        from hil.cfirmware import CFirmware
         from twin.firmwares import model_config
 
-        try:
-            self.fw = CFirmware(model_config(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
-        except CFirmwareUnavailable as e:
-            pytest.skip(f"{e} (.ci/run installs it)")
+        needs_firmware("c")
+        self.fw = CFirmware(model_config(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
         self._make = lambda: CFirmware(model_config(rate_hz=RATE_HZ), telemetry_rate_hz=RATE_HZ / EVERY)
         self.k = 0
         self.k_boot = 0  # the tick the board last booted at: its clock counts from there
@@ -629,18 +626,11 @@ RULES = [r_frames_before_hello_none, r_hello_info, r_hello_hash_not_checked,
          r_foreign_hash_hello_starts_a_session, r_short_is_counted_after_decoding, r_oversize_is_one_drop,
          r_streaming_does_not_stop, r_clock_from_boot, r_reset_starts_afresh]
 
-#: where hil/emulator.py departs from the document, as found by these checks
-#: rules where the Python emulator departs from the document (none today; a case here
-#: runs as a strict xfail naming the departure)
-PY_DEPARTS: dict = {}
-
-
 def _cases():
     for rule in RULES:
         name = rule.__name__.removeprefix("r_")
         yield pytest.param("c", rule, id=f"c-{name}")
-        marks = [pytest.mark.xfail(strict=True, reason=PY_DEPARTS[rule])] if rule in PY_DEPARTS else []
-        yield pytest.param("python", rule, id=f"python-{name}", marks=marks)
+        yield pytest.param("python", rule, id=f"python-{name}")
 
 
 @pytest.mark.parametrize("impl, rule", list(_cases()))

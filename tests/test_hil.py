@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 import signal
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from helpers import (
     emulator,
     error_lines,
     needs_firmware,
+    needs_socat,
     telemetry_until,
     wait_link_drained,
 )
@@ -235,7 +235,7 @@ def test_a_port_that_does_not_exist_or_is_busy_is_one_line_exit_2(tmp_path, caps
     assert len(err) == 1 and emu.port in err[0]
 
 
-@pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed (.ci/run installs it)")
+@needs_socat
 def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
     robot, host = tmp_path / "robot", tmp_path / "host"
 

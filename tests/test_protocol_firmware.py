@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import needs_firmware
 
 from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
 
@@ -64,12 +65,10 @@ def _f32_ulps(x: float, n: int = 4) -> float:
 def _firmware(impl: str, cfg: DsPicConfig):
     if impl == "python":
         return DsPicFirmware(cfg)
-    from hil.cfirmware import CFirmware, CFirmwareUnavailable
+    from hil.cfirmware import CFirmware
 
-    try:
-        return CFirmware(cfg)
-    except CFirmwareUnavailable as e:
-        pytest.skip(f"{e} (.ci/run installs it)")
+    needs_firmware("c")
+    return CFirmware(cfg)
 
 
 def _pid_state(fw, side: int) -> tuple[float, float, float]:

@@ -9,7 +9,6 @@ import itertools
 import math
 import os
 import select
-import shutil
 import subprocess
 import threading
 import time
@@ -17,7 +16,7 @@ import time
 import numpy as np
 import pytest
 import serial
-from helpers import emulator
+from helpers import emulator, needs_socat
 
 from hil.ros_arduino_bridge import BadReply, InvalidCommand, RabClient, ReplyTimeout
 from twin.firmwares import model_config
@@ -219,7 +218,6 @@ def test_the_batch_runs_the_same_pid_as_one_board():
 
 # the emulator over real ptys and socat --------------------------------------------------
 
-needs_socat = pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed")
 
 
 @contextlib.contextmanager
