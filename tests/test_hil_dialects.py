@@ -125,8 +125,10 @@ def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_pa
     robot_xml = write_model(hidden, tmp_path / "hidden.xml")[0]
 
     def run(*args: str, tel: str = "100") -> dict:
+        # real time: at --speed 2 one CI run in four saw a late COMMAND open the calibrated
+        # shadow's gap to 1.9 mm (0.37-0.40 mm in the others)
         emu, port = _start_emulator(args[0], "--set", f'model="{robot_xml}"', "--telemetry-rate", tel,
-                                    "--speed", "2")
+                                    "--speed", "1")
         try:
             assert main(["hil", *args, "--port", port, "--json"]) == 0
         finally:
