@@ -7,21 +7,26 @@
 How it behaves: the library is named after a hash of the sources, the flags and the
 compiler's path, and lives in `$XDG_CACHE_HOME/diffbot-twin` (else `~/.cache/...`;
 `TWIN_FIRMWARE_CACHE` overrides), so a changed source rebuilds and an unchanged one is
-not recompiled. A build writes a temporary file and renames it into place, so two
-processes building at once both end with a whole library. The compiler is `$CC`, else
-the first of cc, gcc, clang on PATH. Standard library only: it runs before anything
-else of the project is importable.
+not recompiled (`twin.cbuild`, which the compiled plant shares).
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
+
+from twin.cbuild import BASE_CFLAGS, BuildFailed, CLibrary, CompilerMissing, find_compiler
+
+__all__ = [
+    "CFLAGS",
+    "CORE",
+    "LIBRARY",
+    "BuildFailed",
+    "CompilerMissing",
+    "build_shared",
+    "find_compiler",
+    "library_path",
+]
 
 
 def _core_dir() -> Path:
@@ -35,79 +40,20 @@ def _core_dir() -> Path:
 
 
 CORE = _core_dir()
-SOURCES = ("fw.c",)
-HEADERS = ("fw.h", "fw_limits.h")
-# -ffp-contract=off: no fused multiply-add, so each f32 operation rounds as the Python
-# firmware's operation order says (gcc already does this in -std=c99; clang may not)
-CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off")
-LIB_STEM = "libdiffbot_fw"
-
-
-class CompilerMissing(RuntimeError):
-    """No C compiler on this machine."""
-
-
-class BuildFailed(RuntimeError):
-    """The compiler ran and refused the sources; the message holds its first error."""
-
-
-def find_compiler() -> str | None:
-    """$CC if set (and found), else cc, gcc or clang from PATH, else None."""
-    cc = os.environ.get("CC")
-    if cc:
-        return shutil.which(cc)
-    for name in ("cc", "gcc", "clang"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return None
-
-
-def cache_dir() -> Path:
-    env = os.environ.get("TWIN_FIRMWARE_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "diffbot-twin"
-
-
-def _suffix() -> str:
-    return ".dylib" if sys.platform == "darwin" else ".dll" if os.name == "nt" else ".so"
+CFLAGS = BASE_CFLAGS
+LIBRARY = CLibrary("libdiffbot_fw", CORE, ("fw.c",), ("fw.h", "fw_limits.h"), cflags=CFLAGS, what="the C firmware")
 
 
 def library_path(compiler: str) -> Path:
     """Where the library for these sources, flags and compiler lives (built or not)."""
-    h = hashlib.sha256()
-    for name in (*SOURCES, *HEADERS):
-        h.update(name.encode() + b"\0" + (CORE / name).read_bytes())
-    h.update(" ".join((compiler, *CFLAGS)).encode())
-    return cache_dir() / f"{LIB_STEM}-{h.hexdigest()[:16]}{_suffix()}"
+    return LIBRARY.path(compiler)
 
 
 def build_shared(*, force: bool = False) -> Path:
     """The core as a shared library: compiled if needed, cached otherwise.
 
     Raises CompilerMissing when there is no compiler, BuildFailed when it fails."""
-    cc = find_compiler()
-    if cc is None:
-        raise CompilerMissing("the C firmware needs a C compiler (cc); install gcc")
-    out = library_path(cc)
-    if out.exists() and not force:
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.stem + ".", suffix=_suffix(), dir=out.parent)
-    os.close(fd)
-    cmd = [cc, *CFLAGS, "-o", tmp, *(str(CORE / s) for s in SOURCES)]
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        if r.returncode != 0:
-            lines = [ln for ln in (r.stderr or r.stdout).splitlines() if "error" in ln] or r.stderr.splitlines()
-            raise BuildFailed(f"the C firmware did not build with {cc}: {lines[0] if lines else 'no output'}")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+    return LIBRARY.build(force=force)
 
 
 def main(argv: list[str] | None = None) -> int:
