@@ -74,7 +74,7 @@ def _firmware(impl: str, cfg: DsPicConfig):
 def _pid_state(fw, side: int) -> tuple[float, float, float]:
     """(I, D, e_prev) of one wheel."""
     if isinstance(fw, DsPicFirmware):
-        return tuple(fw._state[side])
+        return tuple(fw.pid_states[side])
     return fw.pid_state(side)
 
 

@@ -24,6 +24,7 @@ class runs in `twin sim`, the batch, `twin emulate` and the HIL shadow.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -117,6 +118,7 @@ class Plant:
         #: physics steps taken since reset, and the tick count
         self.step_count = 0
         self.ticks = 0
+        self._bind_kernel()
 
     def _make_batch(self, n: int, params: dict[str, np.ndarray], nthread: int) -> mujoco.batch.Batch:
         import mujoco.batch
@@ -209,10 +211,63 @@ class Plant:
         else:
             self._advance_array(n_steps)
 
+    def _bind_kernel(self) -> None:
+        """The compiled plant (`twin.kernel`) for one robot whose firmware has a C tick;
+        else `_kernel` stays None and every tick runs in Python."""
+        self._kernel = None
+        fw = self.firmware
+        name, state = getattr(fw, "KERNEL_TICK", None), getattr(fw, "kernel_state", None)
+        if self.n is not None or name is None or state is None:
+            return
+        from . import kernel
+
+        lib = kernel.load()
+        if lib is None:
+            return
+        ks = self._kstate = kernel.PlantState()
+        ks.m, ks.d, ks.fw = self.model._address, self.data._address, ctypes.addressof(state)
+        ks.tick = kernel.tick_address(lib, name)
+        ks.counts_per_rad, ks.supply_v, ks.period_s = self.counts_per_rad, self.supply_v, self.firmware_period_s
+        ks.gear_k[0], ks.gear_k[1] = self._gear_k
+        ks.steps_per_tick = self.steps_per_tick
+        ks.qpos_l, ks.qpos_r, ks.dof_l, ks.dof_r, ks.act_l, ks.act_r = (
+            self._ql, self._qr, self._dl, self._dr, self._al, self._ar)
+        self._kref = ctypes.byref(ks)
+        self._kernel = lib.tw_advance
+        self._kernel_state = state  # the struct's owner: the address above stays valid
+        self._sync_kernel()
+
+    def use_kernel(self, on: bool) -> None:
+        """Run the compiled plant where it can (the default where it loads), or never."""
+        if on:
+            self._bind_kernel()
+        else:
+            self._kernel = None
+
+    def _sync_kernel(self) -> None:
+        """What disturbances change, copied to the compiled plant's struct: called where
+        they change it, not at each of its calls."""
+        if self._kernel is not None:
+            ks, vf, oc = self._kstate, self.voltage_factor, self.open_circuit
+            ks.vf[0], ks.vf[1], ks.open_circuit[0], ks.open_circuit[1] = vf[0], vf[1], oc[0], oc[1]
+            ks.next_start_s = self._next_start_s
+
     def _advance_float(self, n_steps: int) -> None:
-        """The loop `twin sim` runs between control instants, 30 000 ticks a 150 s run:
-        what it reads is bound once per call, since attribute lookups and a call per
-        tick would be a tenth of the Python time."""
+        """The loop `twin sim` runs between control instants, 30 000 ticks a 150 s run.
+        The compiled plant takes it where it can: no disturbance acting, no encoder noise
+        (and it hands back the tick where one starts). The Python loop below is the same
+        arithmetic; what it reads is bound once per call, since attribute lookups and a
+        call per tick would be a tenth of the Python time."""
+        if self._kernel is not None and not self.active and not self._noisy and n_steps <= 2**31 - 1:
+            ks, end = self._kstate, self.step_count + n_steps
+            ks.step_count, ks.ticks = self.step_count, self.ticks
+            status = self._kernel(self._kref, n_steps)
+            self.step_count, self.ticks = ks.step_count, ks.ticks
+            if status == 0:
+                return
+            if status == 1:
+                self._diverged()
+            n_steps = end - self.step_count  # a disturbance's tick: Python takes it from here
         m, d = self.model, self.data
         qp, qvel, ctrl = self.qpos, self.qvel, self.ctrl
         ql, qr, dl, dr, al, ar = self._ql, self._qr, self._dl, self._dr, self._al, self._ar
@@ -243,10 +298,14 @@ class Plant:
             s += k
             if warn.number > 0:
                 self.step_count, self.ticks = s, tick
-                # MuJoCo has already reset the state; the step's time is the news
-                text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
-                raise SimulationDiverged(s * self.timestep_s, f"MuJoCo: {text}; check the timestep, gains and forces")
+                self._diverged()
         self.step_count, self.ticks = s, tick
+
+    def _diverged(self) -> None:
+        # MuJoCo has already reset the state; the step's time is the news
+        text = self.warnings[-1].strip().rstrip(".") if self.warnings else "bad accelerations"
+        raise SimulationDiverged(self.step_count * self.timestep_s,
+                                 f"MuJoCo: {text}; check the timestep, gains and forces")
 
     def _advance_array(self, n_steps: int) -> None:
         b = self.batch
@@ -287,16 +346,19 @@ class Plant:
                 dist.during(self, tt)
         self._next_start_s = pending[0].start_s if pending else math.inf
         self._noisy = bool(np.any(self.encoder_noise_std[0]) or np.any(self.encoder_noise_std[1]))
+        self._sync_kernel()
 
     def schedule(self, disturbances: Sequence) -> None:
         """Add disturbances to those pending (times on this plant's clock)."""
         self._pending = sorted([*self._pending, *disturbances], key=lambda x: x.start_s)
         self._next_start_s = self._pending[0].start_s if self._pending else math.inf
+        self._sync_kernel()
 
     def stop_disturbances(self) -> None:
         for dist in self.active:
             dist.stop(self)
         self.active.clear()
+        self._sync_kernel()
 
     # -- what the run reads between ticks ---------------------------------------------------
 

@@ -28,6 +28,7 @@ emulator, and as the HIL shadow's firmware. It imports no MuJoCo.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
@@ -37,7 +38,10 @@ import numpy as np
 from controllers.pid import PIDParams, PIDState, pid_step
 from controllers.pid import pid_step_float as _pid_float
 
+from ..kernel import DsPicState
 from .base import LastCountsDriver
+
+_new = tuple.__new__
 
 
 @dataclass(frozen=True)
@@ -79,14 +83,46 @@ class DsPicConfig:
 
 
 
+class _OneOrN:
+    """A firmware attribute that, for one robot, lives in the C state struct (`_c`, a
+    `twin.kernel.DsPicState`, which the compiled plant ticks in place), and for N robots in
+    the instance as numpy arrays."""
+
+    def __init__(self, field: str) -> None:
+        self.field = field
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.key = "_n_" + name
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Any:
+        if obj is None:
+            return self
+        c = obj._c
+        return obj.__dict__[self.key] if c is None else getattr(c, self.field)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        c = obj._c
+        if c is None:
+            obj.__dict__[self.key] = value
+        else:
+            setattr(c, self.field, value)
+
+
 class DsPicFirmware:
     """Two wheel-speed PIDs, encoder speed estimation and a latched watchdog."""
 
     kind: ClassVar[str] = "dspic"
+    #: the compiled plant's tick for this firmware (twin/csrc/plant.c)
+    KERNEL_TICK: ClassVar[str] = "tw_dspic_tick"
+
+    armed = _OneOrN("armed")
+    watchdog_tripped = _OneOrN("tripped")
+    ticks = _OneOrN("ticks")
 
     def __init__(self, config: DsPicConfig, *, n: int | None = None) -> None:
         self.config = config
         self.n = n
+        self._c: DsPicState | None = None
         self._pid = config.pid
         # integer microseconds, as the C core and the protocol count them: float seconds
         # made (k + 40) * 5 ms - k * 5 ms exceed 0.2 s for two k in five, a tick early
@@ -104,18 +140,60 @@ class DsPicFirmware:
         return False if self.n is None else np.zeros(self.n, dtype=bool)
 
     def reset(self) -> None:
+        if self.n is None:
+            # one robot: the state is a C struct, which the Python tick and the compiled
+            # plant both work on; the lists are views of it (bound once: callers keep them).
+            # A reset (a reboot) zeroes it in place: the compiled plant holds its address
+            c = self._c
+            if c is None:
+                self._c = c = DsPicState()
+            else:
+                ctypes.memset(ctypes.addressof(c), 0, ctypes.sizeof(c))
+            c.rad_per_count_tick = self._rad_per_count_tick
+            c.watchdog_us = self._watchdog_us
+            self._params_to_state()
+            self.setpoint_rad_s, self.measured_rad_s, self.duty = c.sp, c.meas, c.duty
+            self.counts, self.saturated, self._prev = c.counts, c.sat, c.prev
+            self._integ, self._deriv, self._perr = c.integ, c.deriv, c.perr
+            return
         z = self._zeros
         self.setpoint_rad_s = [z(), z()]
         self.measured_rad_s = [z(), z()]
         self.duty = [z(), z()]
-        self.counts = [0, 0] if self.n is None else [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
+        self.counts = [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
         self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
         self._prev_counts: list | None = None
-        self._last_command_us: int | None = None
+        self._n_last_command_us: int | None = None
         self.armed = self._flags()
         self.watchdog_tripped = self._flags()
         self.saturated = [self._flags(), self._flags()]
         self.ticks = 0
+
+    def _params_to_state(self) -> None:
+        c, p = self._c, self._pid
+        if c is not None:
+            c.kp, c.ki, c.kd, c.dt = p.kp, p.ki, p.kd, p.dt_s
+            c.umin, c.umax, c.nfilt = p.u_min, p.u_max, p.derivative_filter_n
+
+    @property
+    def kernel_state(self) -> DsPicState | None:
+        """The one-robot state struct the compiled plant ticks (None for N robots)."""
+        return self._c
+
+    @property
+    def _last_command_us(self) -> int | None:
+        c = self._c
+        if c is None:
+            return self._n_last_command_us
+        return c.last_cmd_us if c.has_cmd else None
+
+    @_last_command_us.setter
+    def _last_command_us(self, us: int) -> None:
+        c = self._c
+        if c is None:
+            self._n_last_command_us = us
+        else:
+            c.last_cmd_us, c.has_cmd = us, True
 
     def gains(self) -> dict[str, float]:
         c = self.config
@@ -129,6 +207,7 @@ class DsPicFirmware:
         the paper's gains, where the integral term dominates)."""
         self.config = replace(self.config, kp=kp, ki=ki, kd=kd)
         self._pid = self.config.pid
+        self._params_to_state()
 
     def command(self, w_left: Any, w_right: Any, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
         """A valid setpoint from the host: feeds the watchdog. `arm` arms a disarmed
@@ -155,10 +234,17 @@ class DsPicFirmware:
 
     def _reset_pid(self, which: Any) -> None:
         if self.n is None:
-            z = self._zeros
-            self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
+            for v in (self._integ, self._deriv, self._perr):
+                v[0] = v[1] = 0.0
         else:
             self._state = [PIDState(*(np.where(which, 0.0, v) for v in st)) for st in self._state]
+
+    @property
+    def pid_states(self) -> list[PIDState]:
+        """Each wheel's PID state (integral, filtered derivative, previous error)."""
+        if self.n is None:
+            return [PIDState(self._integ[i], self._deriv[i], self._perr[i]) for i in (0, 1)]
+        return list(self._state)
 
     def _disarm(self, which: Any) -> None:
         # duty 0 is no saturation: the flags say what the duty is now (as the C core's do)
@@ -189,30 +275,30 @@ class DsPicFirmware:
             prev[1] = counts_right
 
     def _tick_float(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
-        """One timer interrupt: sample encoders, run the PIDs, return the duties. `_sample`
-        written out, and the float PID called directly: 30 000 calls a 150 s run."""
-        self.ticks += 1
-        counts, meas = self.counts, self.measured_rad_s
+        """One timer interrupt: sample encoders, run the PIDs, return the duties, on the
+        state struct. twin/csrc/plant.c's tw_dspic_tick is this function in C (held to it
+        bit for bit by tests/test_kernel.py), and runs where `twin sim` can."""
+        c = self._c
+        c.ticks += 1
+        counts, meas, prev = self.counts, self.measured_rad_s, self._prev
         counts[0] = counts_left
         counts[1] = counts_right
-        prev = self._prev_counts
-        if prev is None:
-            self._prev_counts = [counts_left, counts_right]
-        else:
+        if c.has_prev:
             k = self._rad_per_count_tick
             meas[0] = (counts_left - prev[0]) * k
             meas[1] = (counts_right - prev[1]) * k
-            prev[0] = counts_left
-            prev[1] = counts_right
-        if self.armed and (self._last_command_us is None
-                           or round(now_s * 1e6) - self._last_command_us > self._watchdog_us):
-            self.watchdog_tripped = True
+        else:
+            c.has_prev = True
+        prev[0] = counts_left
+        prev[1] = counts_right
+        if c.armed and (not c.has_cmd or round(now_s * 1e6) - c.last_cmd_us > self._watchdog_us):
+            c.tripped = True
             self._disarm(True)
-        if not self.armed:
+        if not c.armed:
             return 0.0, 0.0
-        p, st, sp = self._pid, self._state, self.setpoint_rad_s
-        ul, st[0] = _pid_float(sp[0] - meas[0], st[0], p)
-        ur, st[1] = _pid_float(sp[1] - meas[1], st[1], p)
+        p, sp, ig, dv, pe = self._pid, self.setpoint_rad_s, self._integ, self._deriv, self._perr
+        ul, (ig[0], dv[0], pe[0]) = _pid_float(sp[0] - meas[0], _new(PIDState, (ig[0], dv[0], pe[0])), p)
+        ur, (ig[1], dv[1], pe[1]) = _pid_float(sp[1] - meas[1], _new(PIDState, (ig[1], dv[1], pe[1])), p)
         duty, sat = self.duty, self.saturated
         duty[0], duty[1] = ul, ur
         sat[0] = ul >= p.u_max or ul <= p.u_min

@@ -1,0 +1,165 @@
+"""The compiled plant (twin/csrc/plant.c) against the Python plant it stands in for: the
+same run to the last bit, tick by tick and whole, and the same failure."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+from helpers import ROOT
+
+from twin import kernel
+from twin.errors import SimulationDiverged
+from twin.firmwares.dspic import DsPicConfig, DsPicFirmware
+from twin.scenario import BUILTIN, from_dict, load_scenario
+from twin.sim import Simulation
+
+pytestmark = pytest.mark.skipif(kernel.load() is None, reason=f"the compiled plant cannot run here: {kernel.why_not}")
+
+
+def _both(make):
+    """The same simulation on the compiled plant and on the Python one."""
+    fast, slow = make(), make()
+    assert fast.plant._kernel is not None
+    slow.plant.use_kernel(False)
+    return fast.run(), slow.run()
+
+
+def _same_table(a, b):
+    ta, tb = a.record.table[:a.record.rows], b.record.table[:b.record.rows]
+    assert ta.shape == tb.shape
+    # bit for bit, NaN where NaN: not a tolerance
+    assert np.array_equal(ta, tb, equal_nan=True)
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_the_compiled_plant_runs_every_builtin_as_python_does_to_the_last_bit(name):
+    a, b = _both(lambda: Simulation(load_scenario(name)))
+    _same_table(a, b)
+    drop = {"wall_time_s", "real_time_factor"}
+    fast, slow = ({k: v for k, v in r.metrics.items() if k not in drop} for r in (a, b))
+    assert fast == slow
+
+
+def test_every_disturbance_kind_hands_its_ticks_to_python_and_back():
+    """Each kind starts, acts and ends inside the compiled run; encoder noise draws from
+    numpy's generator, so its ticks must be Python's, and the same draws."""
+    dist = [
+        {"kind": "wheel_block", "start_s": 0.5, "duration_s": 0.4, "wheel": "left"},
+        {"kind": "shove", "start_s": 1.2, "duration_s": 0.1, "force_n": [3.0, -2.0]},
+        {"kind": "slippery_floor", "start_s": 1.6, "duration_s": 0.5, "friction": 0.05},
+        {"kind": "motor_fault", "start_s": 2.3, "duration_s": 0.5, "wheel": "right", "voltage_factor": 0.4},
+        {"kind": "motor_fault", "start_s": 3.0, "duration_s": 0.5, "wheel": "left", "open_circuit": True},
+        {"kind": "encoder_noise", "start_s": 3.7, "duration_s": 0.6, "counts_std": 2.0},
+    ]
+    raw = {"name": "d", "duration_s": 5.0, "trajectory": {"kind": "circle"}, "disturbances": dist}
+    a, b = _both(lambda: Simulation(from_dict(raw)))
+    _same_table(a, b)
+    # and the disturbances did something: the block stops the left wheel
+    w = a.record.log["wL_true"]
+    t = a.record.log["t"]
+    assert np.max(np.abs(w[(t > 0.7) & (t < 0.9)])) < 0.5 * np.max(np.abs(w[(t > 4.5)]))
+
+
+def _python_and_c_firmware(**cfg):
+    c = DsPicConfig(encoder_cpr=6400, rate_hz=200.0, supply_voltage_v=12.0, watchdog_s=0.2, **cfg)
+    return DsPicFirmware(c), DsPicFirmware(c)
+
+
+def _c_tick(lib, fw, cl, cr, now_s):
+    dl, dr = kernel.ctypes.c_double(), kernel.ctypes.c_double()
+    lib.tw_dspic_tick(kernel.ctypes.addressof(fw.kernel_state), cl, cr, now_s, kernel.ctypes.byref(dl),
+                      kernel.ctypes.byref(dr))
+    return dl.value, dr.value
+
+
+@pytest.mark.parametrize("gains", [{}, {"kp": 0.3, "ki": 4.0, "kd": 0.002}, {"kp": 2.0, "ki": 40.0}],
+                         ids=["table1", "pid_with_derivative", "saturating"])
+def test_the_c_tick_is_the_python_tick_in_every_branch(gains):
+    """Random counts and setpoints over every branch: the derivative filter, both
+    anti-windup clamps, saturation, the watchdog's trip and the re-arm. The struct after
+    each tick, field by field, bit for bit."""
+    lib = kernel.load()
+    py, c = _python_and_c_firmware(**gains)
+    rng = np.random.default_rng(7)
+    counts = np.zeros(2, dtype=np.int64)
+    branches = {"tripped": 0, "saturated": 0, "rearmed": 0}
+    for k in range(4000):
+        now = k / 200.0
+        # commands at 100 Hz, with gaps past the 0.2 s watchdog now and then
+        if k % 2 == 0 and not 300 <= k % 1000 < 400:
+            sp = rng.uniform(-30.0, 30.0, 2).tolist()
+            was = py.armed
+            for fw in (py, c):
+                fw.command(sp[0], sp[1], now_s=now)
+            branches["rearmed"] += not was
+        counts += rng.integers(-400, 400, 2)
+        a = py.tick(int(counts[0]), int(counts[1]), now_s=now)
+        b = _c_tick(lib, c, int(counts[0]), int(counts[1]), now)
+        assert a == b, k
+        assert bytes(py.kernel_state) == bytes(c.kernel_state), k
+        branches["tripped"] += py.watchdog_tripped
+        branches["saturated"] += any(py.saturated)
+    assert all(branches.values()), branches
+
+
+def test_a_divergence_on_the_compiled_plant_is_reported_at_python_s_step():
+    """MuJoCo's bad-acceleration warning inside the C loop: the same SimulationDiverged,
+    at the same step, with MuJoCo's own text."""
+    out = []
+    for compiled in (True, False):
+        sim = Simulation(load_scenario("circle", ["duration_s=2"]))
+        pl = sim.plant
+        pl.use_kernel(compiled)
+        assert (pl._kernel is not None) == compiled
+        warnings: list[str] = []
+        previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(warnings.append)
+        pl.warnings = warnings
+        try:
+            pl.reset(0.0, 0.0, 0.0)
+            pl.advance_steps(50)
+            # a force no chassis survives, applied outside any disturbance (the C path runs)
+            pl.xfrc_applied[pl.chassis_body, 0] = 1e30
+            with pytest.raises(SimulationDiverged) as e:
+                pl.advance_steps(500)
+        finally:
+            mujoco.set_mju_user_warning(previous)
+        out.append((pl.step_count, str(e.value)))
+    assert out[0] == out[1]
+    assert out[0][0] < 50 + 500 and "MuJoCo" in out[0][1], out
+
+
+def test_twin_kernel_python_runs_without_the_compiled_plant():
+    probe = ("from twin import kernel; from twin.sim import Simulation; from twin.scenario import load_scenario;"
+             "s = Simulation(load_scenario('line')); print(kernel.load() is None, s.plant._kernel is None,"
+             " kernel.why_not)")
+    env = {**os.environ, "TWIN_KERNEL": "python"}
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "True", "TWIN_KERNEL=python"]
+
+
+def test_the_structs_match_the_c_layout():
+    lib = kernel.load()
+    assert lib.tw_dspic_size() == kernel.ctypes.sizeof(kernel.DsPicState)
+    assert lib.tw_plant_size() == kernel.ctypes.sizeof(kernel.PlantState)
+
+
+def test_a_firmware_reset_keeps_the_compiled_plant_on_the_same_state():
+    """A reboot (the emulator's --reboot-at) resets the firmware mid-run: the compiled plant
+    must tick the state the Python side then reads, not a stale copy."""
+    sim = Simulation(load_scenario("circle", ["duration_s=2"]))
+    pl, fw = sim.plant, sim.firmware
+    pl.reset(0.0, 0.0, 0.0)
+    fw.command(5.0, 5.0, now_s=0.0)
+    pl.advance_steps(50)
+    assert fw.ticks > 1 and fw.measured_rad_s[0] != 0.0
+    fw.reset()
+    assert fw.ticks == 0
+    pl.advance_steps(5)
+    assert fw.ticks == 1 and fw.counts[0] != 0  # the first sample after the reboot, seen here

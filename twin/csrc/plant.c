@@ -1,0 +1,169 @@
+/* The compiled path of one robot's plant between two control instants: firmware ticks and
+ * MuJoCo steps, with no Python in between.
+ *
+ * twin/kernel.py builds this file against the installed mujoco wheel's headers and library,
+ * and twin/plant.py calls tw_advance once per control period where it would otherwise run
+ * `Plant._advance_float`: 2 firmware ticks and 10 physics steps per call in `twin sim`'s
+ * hypotrochoid, each of which costs the Python loop 4 to 5 us of interpreter work.
+ *
+ * Every operation here is the Python path's, in the same order, in IEEE double precision
+ * (built with -ffp-contract=off, so no fused multiply-add rounds differently): a run on this
+ * path equals the Python path's to the last bit, which tests/test_kernel.py holds for every
+ * built-in scenario. Where the Python path does something this file does not (a disturbance
+ * acting, encoder noise drawn from numpy's generator), tw_advance stops at that tick and
+ * returns TW_PYTHON, and Python carries on from the step and tick it left.
+ *
+ * The firmware is a plug-in here too: tw_advance calls the tick through a pointer, with the
+ * firmware's own state struct; tw_dspic_tick is the paper's firmware
+ * (twin/firmwares/dspic.py, `_tick_float` and `controllers.pid.pid_step_float`).
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include <mujoco/mujoco.h>
+
+/* DsPicFirmware's state for one robot, which lives in this struct on either path (the
+ * Python tick reads and writes it through ctypes, twin/kernel.py's DsPicState) */
+typedef struct {
+  double sp[2], meas[2], duty[2];
+  double integ[2], deriv[2], perr[2];
+  double rad_per_count_tick;
+  double kp, ki, kd, dt, umin, umax, nfilt;
+  int64_t counts[2], prev[2];
+  int64_t last_cmd_us, watchdog_us, ticks;
+  uint8_t armed, tripped, has_prev, has_cmd, sat[2], pad_[2];
+} tw_dspic;
+
+typedef void (*tw_tick_fn)(void *fw, int64_t cl, int64_t cr, double now_s, double *duty_l, double *duty_r);
+
+/* the plant's numbers the tick reads, and what it runs on: twin/kernel.py's PlantState. The
+ * pointers travel in the struct, so that a call from Python converts two arguments, not six
+ * (0.14 us against 0.56 us a call, 15 000 calls a run) */
+typedef struct {
+  const mjModel *m;
+  mjData *d;
+  void *fw;
+  tw_tick_fn tick;
+  double counts_per_rad, supply_v, vf[2], gear_k[2], period_s, next_start_s;
+  int64_t step_count, ticks, steps_per_tick;
+  int32_t qpos_l, qpos_r, dof_l, dof_r, act_l, act_r;
+  uint8_t open_circuit[2], pad_[6];
+} tw_plant;
+
+enum { TW_DONE = 0, TW_DIVERGED = 1, TW_PYTHON = 2 };
+
+/* the layouts, which twin/kernel.py holds its ctypes structures to before the first call */
+size_t tw_dspic_size(void) { return sizeof(tw_dspic); }
+size_t tw_plant_size(void) { return sizeof(tw_plant); }
+
+/* Python's max(a, b) and min(a, b): the first argument unless the second is strictly beyond */
+static double py_max(double a, double b) { return b > a ? b : a; }
+static double py_min(double a, double b) { return b < a ? b : a; }
+
+/* controllers.pid.pid_step_float, one wheel */
+static double pid(const tw_dspic *f, double error, double *integ, double *deriv, double *perr) {
+  double d;
+  if (f->kd > 0.0) {
+    double tf = f->kd / (py_max(f->kp, 1e-12) * f->nfilt);
+    d = (tf * *deriv + f->kd * (error - *perr)) / (tf + f->dt);
+  } else {
+    d = 0.0 * error;
+  }
+  double integral0 = *integ;
+  double i_next = integral0 + f->ki * error * f->dt;
+  double pd = f->kp * error + d;
+  double hi = f->umax - pd, lo = f->umin - pd, integral;
+  if (error > 0 && i_next > hi)
+    integral = py_min(i_next, py_max(integral0, hi));
+  else if (error < 0 && i_next < lo)
+    integral = py_max(i_next, py_min(integral0, lo));
+  else
+    integral = i_next;
+  double u = f->kp * error + integral + d;
+  u = u < f->umin ? f->umin : u > f->umax ? f->umax : u;
+  *integ = integral;
+  *deriv = d;
+  *perr = error;
+  return u;
+}
+
+static void dspic_disarm(tw_dspic *f) {
+  f->armed = 0;
+  f->duty[0] = f->duty[1] = 0.0;
+  f->sat[0] = f->sat[1] = 0;
+  for (int i = 0; i < 2; i++) f->integ[i] = f->deriv[i] = f->perr[i] = 0.0;
+}
+
+/* DsPicFirmware._tick_float */
+void tw_dspic_tick(void *state, int64_t cl, int64_t cr, double now_s, double *duty_l, double *duty_r) {
+  tw_dspic *f = (tw_dspic *)state;
+  f->ticks += 1;
+  f->counts[0] = cl;
+  f->counts[1] = cr;
+  if (!f->has_prev) {
+    f->has_prev = 1;
+  } else {
+    f->meas[0] = (double)(cl - f->prev[0]) * f->rad_per_count_tick;
+    f->meas[1] = (double)(cr - f->prev[1]) * f->rad_per_count_tick;
+  }
+  f->prev[0] = cl;
+  f->prev[1] = cr;
+  /* round(now_s * 1e6): nearbyint rounds half to even in the default mode, as Python does */
+  if (f->armed && (!f->has_cmd || (int64_t)nearbyint(now_s * 1e6) - f->last_cmd_us > f->watchdog_us)) {
+    f->tripped = 1;
+    dspic_disarm(f);
+  }
+  if (!f->armed) {
+    *duty_l = *duty_r = 0.0;
+    return;
+  }
+  double ul = pid(f, f->sp[0] - f->meas[0], &f->integ[0], &f->deriv[0], &f->perr[0]);
+  double ur = pid(f, f->sp[1] - f->meas[1], &f->integ[1], &f->deriv[1], &f->perr[1]);
+  f->duty[0] = ul;
+  f->duty[1] = ur;
+  f->sat[0] = ul >= f->umax || ul <= f->umin;
+  f->sat[1] = ur >= f->umax || ur <= f->umin;
+  *duty_l = ul;
+  *duty_r = ur;
+}
+
+/* Plant._advance_float: n_steps physics steps from p->step_count, a firmware tick at every
+ * multiple of steps_per_tick. Returns TW_DONE, TW_DIVERGED (MuJoCo's bad-acceleration
+ * warning, after the steps that raised it) or TW_PYTHON (a tick a disturbance acts at: not
+ * taken), with p->step_count and p->ticks where it stopped. */
+int tw_advance(tw_plant *p, int n_steps) {
+  const mjModel *m = p->m;
+  mjData *d = p->d;
+  void *fw = p->fw;
+  tw_tick_fn tick_fn = p->tick;
+  int64_t s = p->step_count, end = p->step_count + n_steps, tick = p->ticks, spt = p->steps_per_tick;
+  const mjWarningStat *bad = &d->warning[mjWARN_BADQACC];
+  int status = TW_DONE;
+  while (s < end) {
+    if (s == tick * spt) {
+      double tt = (double)tick * p->period_s;
+      if (tt + 1e-9 >= p->next_start_s) {
+        status = TW_PYTHON;
+        break;
+      }
+      double dl, dr;
+      tick_fn(fw, (int64_t)floor(d->qpos[p->qpos_l] * p->counts_per_rad),
+              (int64_t)floor(d->qpos[p->qpos_r] * p->counts_per_rad), tt, &dl, &dr);
+      /* an open circuit: the back-EMF voltage, so the winding carries no current */
+      d->ctrl[p->act_l] = p->open_circuit[0] ? p->gear_k[0] * d->qvel[p->dof_l] : dl * p->supply_v * p->vf[0];
+      d->ctrl[p->act_r] = p->open_circuit[1] ? p->gear_k[1] * d->qvel[p->dof_r] : dr * p->supply_v * p->vf[1];
+      tick += 1;
+    }
+    int64_t k = (tick * spt < end ? tick * spt : end) - s;
+    for (int64_t i = 0; i < k; i++) mj_step(m, d);
+    s += k;
+    if (bad->number > 0) {
+      status = TW_DIVERGED;
+      break;
+    }
+  }
+  p->step_count = s;
+  p->ticks = tick;
+  return status;
+}
