@@ -25,6 +25,8 @@ from .kinematics import inverse, limit_wheel_speeds, odometry_step
 from .lyapunov import LawOutput, LawState, LyapunovParams, lyapunov_control
 from .trajectories import RefSample
 
+_new = tuple.__new__  # a NamedTuple without its keyword-parsing __new__ (controllers.pid's reason)
+
 _TWO_PI = 2.0 * math.pi
 
 
@@ -105,10 +107,11 @@ def tracking_step_float(ref: RefSample, d_left_rad: float, d_right_rad: float, s
     om = -ommax if om_raw < -ommax else ommax if om_raw > ommax else om_raw
     V = 0.5 * (X1 * X1 + X2 * X2) + 1.0 - cos(X3)
     Vdot = X1 * (v2 * cos(X3) - v1) + (v2 * X2 + om2 - om) * sin(X3)
-    out = LawOutput(X1, X2, X3, v1_raw, om_raw, v1, om, False, V, Vdot)
+    out = _new(LawOutput, (X1, X2, X3, v1_raw, om_raw, v1, om, False, V, Vdot))
     # inverse kinematics and the wheel limit
     halfw = 0.5 * L * om
     wl, wr = (v1 - halfw) / r, (v1 + halfw) / r
     peak = max(abs(wl), abs(wr))
     scale = min(1.0, p.wheel_speed_max_rad_s / max(peak, 1e-12))
-    return Setpoints(wl * scale, wr * scale, scale, out), TrackingState(x, y, th, LawState(om))
+    return (_new(Setpoints, (wl * scale, wr * scale, scale, out)),
+            _new(TrackingState, (x, y, th, _new(LawState, (om,)))))

@@ -35,6 +35,8 @@ from .record import COLUMNS, RunRecord
 from .scenario import Scenario
 from .step import ControlState, Observation, References, control_step
 
+_new = tuple.__new__  # the Observation without NamedTuple's keyword parsing: 0.2 us of 13 a period
+
 __all__ = ["COLUMNS", "Result", "Simulation", "Sink"]
 
 
@@ -119,7 +121,7 @@ class Simulation:
             t = k / rate
             cl, cr = host_counts(pl)
             xt, yt, tht, wlt, wrt, vl, vr, il, ir = readings()
-            obs = Observation(xt, yt, tht, measured[0], measured[1], wlt, wrt, duty[0], duty[1], vl, vr, il, ir)
+            obs = _new(Observation, (xt, yt, tht, measured[0], measured[1], wlt, wrt, duty[0], duty[1], vl, vr, il, ir))
             rec, state = control_step(t, at(k), cl, cr, obs, state, params)
             send(rec.wL_cmd, rec.wR_cmd, now_s=t)
             if block is None:

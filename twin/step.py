@@ -83,18 +83,20 @@ def control_step(t: float, ref: RefSample, counts_left: Any, counts_right: Any, 
     k = p.rad_per_count
     dl = count_delta(counts_left, state.counts_left) * k
     dr = count_delta(counts_right, state.counts_right) * k
-    override = (obs.x, obs.y, obs.theta) if p.truth else None
-    sp, ts = tracking_step(ref, dl, dr, state.tracking, p.tracking, pose_override=override)
-    law = sp.law
+    ox, oy, oth, wlm, wrm, wlt, wrt, dyl, dyr, vl, vr, il, ir = obs
+    sp, ts = tracking_step(ref, dl, dr, state.tracking, p.tracking, pose_override=(ox, oy, oth) if p.truth else None)
+    wl, wr, scale, law = sp
+    X1, X2, X3, v1_raw, om_raw, v1, om, held, V, Vdot = law
+    rx, ry, rth, _, _ = ref
     # by position, in Record's field order (a keyword call costs 2 us a period, a tenth of
-    # the step); tests/test_core.py holds every field to its source by name
+    # the step; unpacking the inputs once is 0.3 us less than reading 30 named fields);
+    # tests/test_core.py holds every field to its source by name
     rec = _new(Record, (
-        t, ref.x, ref.y, ref.theta, obs.x, obs.y, obs.theta, ts.x, ts.y, ts.theta, NAN, NAN, NAN, NAN, NAN,
-        law.X1, law.X2, law.X3, law.V, law.Vdot, law.v1_raw, law.omega1_raw, law.v1, law.omega1, law.held * 1.0,
-        sp.wheel_scale, sp.w_left, sp.w_right, obs.wL_meas, obs.wR_meas, obs.wL_true, obs.wR_true,
-        obs.duty_L, obs.duty_R, obs.volt_L, obs.volt_R, obs.current_L, obs.current_R,
+        t, rx, ry, rth, ox, oy, oth, ts[0], ts[1], ts[2], NAN, NAN, NAN, NAN, NAN,
+        X1, X2, X3, V, Vdot, v1_raw, om_raw, v1, om, held * 1.0,
+        scale, wl, wr, wlm, wrm, wlt, wrt, dyl, dyr, vl, vr, il, ir,
     ))
-    return rec, ControlState(ts, counts_left, counts_right)
+    return rec, _new(ControlState, (ts, counts_left, counts_right))
 
 
 class References:
@@ -107,7 +109,7 @@ class References:
         self.block = block
         self._lo = 0
         self._hi = 0
-        self._cols: tuple[list[float], ...] = ()
+        self._rows: list[RefSample] = []
 
     def at(self, k: int) -> RefSample:
         if not self._lo <= k < self._hi:
@@ -116,7 +118,6 @@ class References:
             self._lo, self._hi = k, k + self.block
             t = np.arange(self._lo, self._hi) / self.rate_hz
             s = self.trajectory.sample(t, unwrap=False)
-            self._cols = tuple(np.broadcast_to(c, t.shape).tolist() for c in s)
-        i = k - self._lo
-        c = self._cols
-        return RefSample(c[0][i], c[1][i], c[2][i], c[3][i], c[4][i])
+            cols = (np.broadcast_to(c, t.shape).tolist() for c in s)
+            self._rows = [_new(RefSample, r) for r in zip(*cols, strict=True)]
+        return self._rows[k - self._lo]
