@@ -163,3 +163,33 @@ def test_a_firmware_reset_keeps_the_compiled_plant_on_the_same_state():
     assert fw.ticks == 0
     pl.advance_steps(5)
     assert fw.ticks == 1 and fw.counts[0] != 0  # the first sample after the reboot, seen here
+
+
+def test_a_batch_on_the_c_tick_is_the_numpy_batch_to_the_last_bit(monkeypatch):
+    """Per-robot gains (a derivative term among them), encoder resolutions and a wheel
+    block: the batch hands the block's ticks to numpy and takes the rest in C."""
+    from twin.batch import BatchRun
+
+    sc = load_scenario("lissajous", ["duration_s=4", "disturbances.0.start_s=1.0", "disturbances.0.duration_s=0.5"])
+    vary = {"K1": [0.1, 0.3, 0.05], "kp": [0.0127, 0.05, 0.3], "kd": [0.0, 0.001, 0.0],
+            "encoder_cpr": [6400, 1024, 6400]}
+    fast = BatchRun(sc, vary).run()
+    monkeypatch.setenv("TWIN_KERNEL", "python")
+    slow = BatchRun(sc, vary).run()
+    for col, v in slow.log.items():
+        assert np.array_equal(fast.log[col], v, equal_nan=True), col
+    # the block acted, and the robots differ
+    assert fast.metrics[0]["disturbances"][0]["peak_path_error_m"] > 0
+    assert not np.array_equal(fast.log["x"][:, 0], fast.log["x"][:, 2])
+
+
+def test_a_batch_binds_the_c_tick_unless_told_not_to(monkeypatch):
+    from twin.firmwares.dspic import DsPicConfig as C
+    from twin.model import load_robot
+    from twin.plant import Plant
+
+    robot = load_robot()
+    cfg = C(encoder_cpr=6400, rate_hz=200.0, supply_voltage_v=12.0, watchdog_s=0.2)
+    assert Plant(robot, DsPicFirmware(cfg, n=3), n=3)._kbatch is not None
+    monkeypatch.setenv("TWIN_KERNEL", "python")
+    assert Plant(robot, DsPicFirmware(cfg, n=3), n=3)._kbatch is None

@@ -95,6 +95,17 @@ class PlantState(ctypes.Structure):
     ]
 
 
+class BatchState(ctypes.Structure):
+    """tw_batch: N robots of a mujoco.batch.Batch, for one firmware tick each."""
+
+    _fields_ = [
+        ("fw", ctypes.c_void_p), ("tick", ctypes.c_void_p), ("qpos", ctypes.c_void_p), ("ctrl", ctypes.c_void_p),
+        ("counts_per_rad", ctypes.c_void_p), ("supply_v", ctypes.c_double), ("now_s", ctypes.c_double),
+        ("n", ctypes.c_int64), ("row", ctypes.c_int64),
+        ("qpos_l", ctypes.c_int32), ("qpos_r", ctypes.c_int32), ("act_l", ctypes.c_int32), ("act_r", ctypes.c_int32),
+    ]
+
+
 _LIB: ctypes.PyDLL | None = None
 _TRIED = False
 #: why load() returned None, for `twin bench` and the tests' skip lines
@@ -132,10 +143,13 @@ def load() -> ctypes.PyDLL | None:
     # conversions are the C prototype's (a pointer, an int), and a declared prototype costs
     # 0.4 us a call in from_param checks
     lib.tw_advance.restype = ctypes.c_int
+    # likewise (byref(BatchState)), with the tick's time in the struct
+    lib.tw_batch_tick.restype = None
     lib.tw_dspic_tick.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_double,
                                   ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
     lib.tw_dspic_tick.restype = None
-    for name, struct in (("tw_dspic_size", DsPicState), ("tw_plant_size", PlantState)):
+    for name, struct in (("tw_dspic_size", DsPicState), ("tw_plant_size", PlantState),
+                         ("tw_batch_size", BatchState)):
         getattr(lib, name).restype = ctypes.c_size_t
         if getattr(lib, name)() != ctypes.sizeof(struct):
             why_not = f"the compiled plant's {name[3:-5]} struct is not twin.kernel's {struct.__name__}"

@@ -38,6 +38,8 @@ from .config import divides
 from .errors import ScenarioError, SimulationDiverged
 from .model import Robot
 
+_TWO_PI = 2.0 * math.pi
+
 #: model fields a batch may vary per robot, and what each writes
 MODEL_PARAMS = ("chassis_mass_kg", "wheel_friction", "motor_resistance_ohm")
 
@@ -214,15 +216,18 @@ class Plant:
     def _bind_kernel(self) -> None:
         """The compiled plant (`twin.kernel`) for one robot whose firmware has a C tick;
         else `_kernel` stays None and every tick runs in Python."""
-        self._kernel = None
+        self._kernel = self._kbatch = None
         fw = self.firmware
         name, state = getattr(fw, "KERNEL_TICK", None), getattr(fw, "kernel_state", None)
-        if self.n is not None or name is None or state is None:
+        if name is None or state is None:
             return
         from . import kernel
 
         lib = kernel.load()
         if lib is None:
+            return
+        if self.n is not None:
+            self._bind_batch_kernel(lib, kernel, name, state)
             return
         ks = self._kstate = kernel.PlantState()
         ks.m, ks.d, ks.fw = self.model._address, self.data._address, ctypes.addressof(state)
@@ -237,20 +242,42 @@ class Plant:
         self._kernel_state = state  # the struct's owner: the address above stays valid
         self._sync_kernel()
 
+    def _bind_batch_kernel(self, lib: Any, kernel: Any, name: str, state: Any) -> None:
+        qpos, ctrl = self.qpos, self.ctrl
+        # the batch's state rows: qpos and ctrl are views of the same (N, nstate) rows
+        rows_ok = (qpos.strides[0] == ctrl.strides[0] and qpos.strides[1] == ctrl.strides[1] == 8
+                   and qpos.dtype == ctrl.dtype == np.float64 and ctrl.flags.writeable)
+        if not rows_ok or np.ndim(self.supply_v) != 0:
+            return
+        kb = self._kbstate = kernel.BatchState()
+        self._kcpr = np.ascontiguousarray(np.broadcast_to(self.counts_per_rad, (self.n,)), dtype=np.float64)
+        kb.fw, kb.tick = ctypes.addressof(state), kernel.tick_address(lib, name)
+        kb.qpos, kb.ctrl, kb.counts_per_rad = qpos.ctypes.data, ctrl.ctypes.data, self._kcpr.ctypes.data
+        kb.supply_v, kb.n, kb.row = float(self.supply_v), self.n, qpos.strides[0] // 8
+        kb.qpos_l, kb.qpos_r, kb.act_l, kb.act_r = self._ql, self._qr, self._al, self._ar
+        self._kbref = ctypes.byref(kb)
+        self._kbatch = lib.tw_batch_tick
+        self._kernel_state = state
+        self._sync_kernel()
+
     def use_kernel(self, on: bool) -> None:
         """Run the compiled plant where it can (the default where it loads), or never."""
         if on:
             self._bind_kernel()
         else:
-            self._kernel = None
+            self._kernel = self._kbatch = None
 
     def _sync_kernel(self) -> None:
         """What disturbances change, copied to the compiled plant's struct: called where
         they change it, not at each of its calls."""
+        vf, oc = self.voltage_factor, self.open_circuit
         if self._kernel is not None:
-            ks, vf, oc = self._kstate, self.voltage_factor, self.open_circuit
+            ks = self._kstate
             ks.vf[0], ks.vf[1], ks.open_circuit[0], ks.open_circuit[1] = vf[0], vf[1], oc[0], oc[1]
             ks.next_start_s = self._next_start_s
+        if self._kbatch is not None:
+            # the batch's C tick applies duty x supply: every robot's wheels whole
+            self._kb_plain = all(np.ndim(x) == 0 for x in (*vf, *oc)) and vf == [1.0, 1.0] and not any(oc)
 
     def _advance_float(self, n_steps: int) -> None:
         """The loop `twin sim` runs between control instants, 30 000 ticks a 150 s run.
@@ -314,15 +341,20 @@ class Plant:
         gl, gr = self._gear_k
         oc, vf, supply, fw = self.open_circuit, self.voltage_factor, self.supply_v, self.firmware
         spt, period = self.steps_per_tick, self.firmware_period_s
+        kb, kbref, kbs = self._kbatch, getattr(self, "_kbref", None), getattr(self, "_kbstate", None)
         s, end = self.step_count, self.step_count + n_steps
         while s < end:
             if s == self.ticks * spt:
                 tt = self.ticks * period
                 if self.active or tt + 1e-9 >= self._next_start_s:
                     self._disturb(tt)
-                duty_l, duty_r = fw.tick(self.read_counts(0), self.read_counts(1), now_s=tt)
-                ctrl[:, al] = np.where(oc[0], gl * qvel[:, dl], duty_l * supply * vf[0])
-                ctrl[:, ar] = np.where(oc[1], gr * qvel[:, dr], duty_r * supply * vf[1])
+                if kb is not None and not self.active and not self._noisy and self._kb_plain:
+                    kbs.now_s = tt
+                    kb(kbref)  # the same tick in C for every robot (twin/csrc/plant.c)
+                else:
+                    duty_l, duty_r = fw.tick(self.read_counts(0), self.read_counts(1), now_s=tt)
+                    ctrl[:, al] = np.where(oc[0], gl * qvel[:, dl], duty_l * supply * vf[0])
+                    ctrl[:, ar] = np.where(oc[1], gr * qvel[:, dr], duty_r * supply * vf[1])
                 self.ticks += 1
             k = min(self.ticks * spt, end) - s
             try:
@@ -385,7 +417,10 @@ class Plant:
         q0 = self._q0
         xt, yt, _, qw, qx, qy, qz = self.qpos[q0:q0 + 7].tolist()
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        self._theta += wrap_angle(yaw - self._yaw_prev)
+        # wrap_angle written out for a float (its scalar-or-array dispatch was a third of
+        # this call): the same operations, so the same heading to the bit
+        a = yaw - self._yaw_prev
+        self._theta += a - _TWO_PI * math.floor((a + math.pi) / _TWO_PI)
         self._yaw_prev = yaw
         qv, c, f = self.qvel, self.ctrl, self.actuator_force
         al, ar = self._al, self._ar

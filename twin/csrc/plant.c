@@ -167,3 +167,35 @@ int tw_advance(tw_plant *p, int n_steps) {
   p->ticks = tick;
   return status;
 }
+
+/* N robots of a mujoco.batch.Batch, one firmware tick each: the encoder counts read from
+ * the batch's qpos rows, robot i's firmware (fw[i], the same tick as one robot's), the duty
+ * times the supply written to its ctrl row. Plant._advance_array's tick for the robots of a
+ * batch where no disturbance acts (all voltage factors 1, no open circuit, no noise): the
+ * numpy firmware over 64 robots was a tenth of `twin bench`'s batch. twin/kernel.py's
+ * BatchState. */
+typedef struct {
+  tw_dspic *fw;
+  tw_tick_fn tick;
+  const double *qpos;
+  double *ctrl;
+  const double *counts_per_rad; /* per robot: the encoder may differ */
+  double supply_v;
+  double now_s; /* the tick's time, set before each call: ctypes passes a double only wrapped */
+  int64_t n, row; /* robots; the doubles from one robot's state row to the next */
+  int32_t qpos_l, qpos_r, act_l, act_r;
+} tw_batch;
+
+size_t tw_batch_size(void) { return sizeof(tw_batch); }
+
+void tw_batch_tick(tw_batch *b) {
+  double tt = b->now_s;
+  for (int64_t i = 0; i < b->n; i++) {
+    const double *q = b->qpos + i * b->row;
+    double *u = b->ctrl + i * b->row, cpr = b->counts_per_rad[i], dl, dr;
+    b->tick(&b->fw[i], (int64_t)floor(q[b->qpos_l] * cpr), (int64_t)floor(q[b->qpos_r] * cpr), tt, &dl, &dr);
+    /* Python's duty * supply * vf with vf = 1.0: the same product, to the bit */
+    u[b->act_l] = dl * b->supply_v * 1.0;
+    u[b->act_r] = dr * b->supply_v * 1.0;
+  }
+}

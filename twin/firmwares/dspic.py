@@ -83,46 +83,55 @@ class DsPicConfig:
 
 
 
-class _OneOrN:
-    """A firmware attribute that, for one robot, lives in the C state struct (`_c`, a
-    `twin.kernel.DsPicState`, which the compiled plant ticks in place), and for N robots in
-    the instance as numpy arrays."""
+class _InState:
+    """A firmware attribute that lives in the C state: for one robot a field of `_c` (a
+    `twin.kernel.DsPicState`), for N a column of `_v` (the numpy view of N of them). Reads
+    of N robots' values are copies, so that a caller keeping one does not see it change;
+    `scalar` fields (the tick count) read as robot 0's, the same for every robot."""
 
-    def __init__(self, field: str) -> None:
+    def __init__(self, field: str, *, scalar: bool = False) -> None:
         self.field = field
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.key = "_n_" + name
+        self.scalar = scalar
 
     def __get__(self, obj: Any, owner: type | None = None) -> Any:
         if obj is None:
             return self
         c = obj._c
-        return obj.__dict__[self.key] if c is None else getattr(c, self.field)
+        if c is not None:
+            return getattr(c, self.field)
+        col = obj._v[self.field]
+        return int(col[0]) if self.scalar else col.copy()
 
     def __set__(self, obj: Any, value: Any) -> None:
         c = obj._c
-        if c is None:
-            obj.__dict__[self.key] = value
-        else:
+        if c is not None:
             setattr(c, self.field, value)
+        else:
+            obj._v[self.field] = value
 
 
 class DsPicFirmware:
-    """Two wheel-speed PIDs, encoder speed estimation and a latched watchdog."""
+    """Two wheel-speed PIDs, encoder speed estimation and a latched watchdog.
+
+    The state lives in C structs (`twin.kernel.DsPicState`, one per robot), which this
+    class's Python ticks and the compiled plant's C tick (twin/csrc/plant.c) both work on
+    in place. `counts`, `measured_rad_s`, `duty`, `saturated` and `setpoint_rad_s` are
+    two-element views of it: live, so bind them once and copy what you keep."""
 
     kind: ClassVar[str] = "dspic"
     #: the compiled plant's tick for this firmware (twin/csrc/plant.c)
     KERNEL_TICK: ClassVar[str] = "tw_dspic_tick"
 
-    armed = _OneOrN("armed")
-    watchdog_tripped = _OneOrN("tripped")
-    ticks = _OneOrN("ticks")
+    armed = _InState("armed")
+    watchdog_tripped = _InState("tripped")
+    ticks = _InState("ticks", scalar=True)
 
     def __init__(self, config: DsPicConfig, *, n: int | None = None) -> None:
         self.config = config
         self.n = n
         self._c: DsPicState | None = None
+        self._cn: ctypes.Array | None = None
+        self._v: np.ndarray | None = None
         self._pid = config.pid
         # integer microseconds, as the C core and the protocol count them: float seconds
         # made (k + 40) * 5 ms - k * 5 ms exceed 0.2 s for two k in five, a tick early
@@ -133,17 +142,10 @@ class DsPicFirmware:
         self.tick = self._tick_float if n is None else self._tick_array
         self.reset()
 
-    def _zeros(self) -> Any:
-        return 0.0 if self.n is None else np.zeros(self.n)
-
-    def _flags(self) -> Any:
-        return False if self.n is None else np.zeros(self.n, dtype=bool)
-
     def reset(self) -> None:
+        """Power-up: every field zero. In place (a reboot), since the compiled plant holds
+        the state's address and callers hold the views."""
         if self.n is None:
-            # one robot: the state is a C struct, which the Python tick and the compiled
-            # plant both work on; the lists are views of it (bound once: callers keep them).
-            # A reset (a reboot) zeroes it in place: the compiled plant holds its address
             c = self._c
             if c is None:
                 self._c = c = DsPicState()
@@ -156,44 +158,49 @@ class DsPicFirmware:
             self.counts, self.saturated, self._prev = c.counts, c.sat, c.prev
             self._integ, self._deriv, self._perr = c.integ, c.deriv, c.perr
             return
-        z = self._zeros
-        self.setpoint_rad_s = [z(), z()]
-        self.measured_rad_s = [z(), z()]
-        self.duty = [z(), z()]
-        self.counts = [np.zeros(self.n, np.int64), np.zeros(self.n, np.int64)]
-        self._state = [PIDState(z(), z(), z()), PIDState(z(), z(), z())]
-        self._prev_counts: list | None = None
-        self._n_last_command_us: int | None = None
-        self.armed = self._flags()
-        self.watchdog_tripped = self._flags()
-        self.saturated = [self._flags(), self._flags()]
-        self.ticks = 0
+        cn = self._cn
+        if cn is None:
+            self._cn = cn = (DsPicState * self.n)()
+        else:
+            ctypes.memset(ctypes.addressof(cn), 0, ctypes.sizeof(cn))
+        v = self._v = np.ctypeslib.as_array(cn)
+        v["rad_per_count_tick"] = self._rad_per_count_tick
+        v["watchdog_us"] = self._watchdog_us
+        self._params_to_state()
+        sp, meas, duty, counts, sat = ([v[f][:, 0], v[f][:, 1]] for f in ("sp", "meas", "duty", "counts", "sat"))
+        self.setpoint_rad_s, self.measured_rad_s, self.duty, self.counts, self.saturated = sp, meas, duty, counts, sat
+        self._integ, self._deriv, self._perr = v["integ"], v["deriv"], v["perr"]
 
     def _params_to_state(self) -> None:
-        c, p = self._c, self._pid
+        p = self._pid
+        c, v = self._c, self._v
         if c is not None:
             c.kp, c.ki, c.kd, c.dt = p.kp, p.ki, p.kd, p.dt_s
             c.umin, c.umax, c.nfilt = p.u_min, p.u_max, p.derivative_filter_n
+        if v is not None:
+            for field, value in (("kp", p.kp), ("ki", p.ki), ("kd", p.kd), ("dt", p.dt_s), ("umin", p.u_min),
+                                 ("umax", p.u_max), ("nfilt", p.derivative_filter_n)):
+                v[field] = value
 
     @property
-    def kernel_state(self) -> DsPicState | None:
-        """The one-robot state struct the compiled plant ticks (None for N robots)."""
-        return self._c
+    def kernel_state(self) -> DsPicState | ctypes.Array | None:
+        """The state the compiled plant ticks: one struct, or the array of N."""
+        return self._c if self.n is None else self._cn
 
     @property
     def _last_command_us(self) -> int | None:
-        c = self._c
-        if c is None:
-            return self._n_last_command_us
-        return c.last_cmd_us if c.has_cmd else None
+        c, v = self._c, self._v
+        if c is not None:
+            return c.last_cmd_us if c.has_cmd else None
+        return int(v["last_cmd_us"][0]) if v["has_cmd"][0] else None
 
     @_last_command_us.setter
     def _last_command_us(self, us: int) -> None:
-        c = self._c
-        if c is None:
-            self._n_last_command_us = us
-        else:
+        c, v = self._c, self._v
+        if c is not None:
             c.last_cmd_us, c.has_cmd = us, True
+        else:
+            v["last_cmd_us"], v["has_cmd"] = us, True
 
     def gains(self) -> dict[str, float]:
         c = self.config
@@ -213,8 +220,22 @@ class DsPicFirmware:
         """A valid setpoint from the host: feeds the watchdog. `arm` arms a disarmed
         robot (and clears a watchdog trip); without it a disarmed robot stays disarmed,
         which is the latch. `enable=False` stops and disarms."""
-        self.setpoint_rad_s[0] = w_left
-        self.setpoint_rad_s[1] = w_right
+        c = self._c
+        if c is not None and c.armed and arm and enable:
+            # the host's every period in `twin sim`: an armed robot gets a new setpoint
+            sp = self.setpoint_rad_s
+            sp[0] = w_left
+            sp[1] = w_right
+            c.last_cmd_us = round(now_s * 1e6)
+            c.has_cmd = True
+            return
+        sp = self.setpoint_rad_s
+        if self.n is None:
+            sp[0] = w_left
+            sp[1] = w_right
+        else:
+            sp[0][...] = w_left
+            sp[1][...] = w_right
         self._last_command_us = round(now_s * 1e6)
         if not enable:
             self._disarm(True)
@@ -228,7 +249,7 @@ class DsPicFirmware:
         else:
             newly = ~self.armed
             if newly.any():
-                self.armed = np.ones(self.n, dtype=bool)
+                self.armed = True
                 self.watchdog_tripped = self.watchdog_tripped & ~newly
                 self._reset_pid(newly)
 
@@ -237,14 +258,17 @@ class DsPicFirmware:
             for v in (self._integ, self._deriv, self._perr):
                 v[0] = v[1] = 0.0
         else:
-            self._state = [PIDState(*(np.where(which, 0.0, v) for v in st)) for st in self._state]
+            w = np.asarray(which)[..., None]
+            for v in (self._integ, self._deriv, self._perr):
+                v[...] = np.where(w, 0.0, v)
 
     @property
     def pid_states(self) -> list[PIDState]:
-        """Each wheel's PID state (integral, filtered derivative, previous error)."""
+        """Each wheel's PID state (integral, filtered derivative, previous error), a copy."""
         if self.n is None:
             return [PIDState(self._integ[i], self._deriv[i], self._perr[i]) for i in (0, 1)]
-        return list(self._state)
+        return [PIDState(self._integ[:, i].copy(), self._deriv[:, i].copy(), self._perr[:, i].copy())
+                for i in (0, 1)]
 
     def _disarm(self, which: Any) -> None:
         # duty 0 is no saturation: the flags say what the duty is now (as the C core's do)
@@ -253,26 +277,13 @@ class DsPicFirmware:
             self.duty[0] = self.duty[1] = 0.0
             self.saturated[0] = self.saturated[1] = False
         else:
-            self.armed = self.armed & ~np.asarray(which)
-            # in place: callers bind the list once
-            self.duty[0], self.duty[1] = (np.where(which, 0.0, d) for d in self.duty)
-            self.saturated[0], self.saturated[1] = (np.where(which, False, f) for f in self.saturated)
+            which = np.asarray(which)
+            self.armed = self.armed & ~which
+            for d in self.duty:
+                d[...] = np.where(which, 0.0, d)
+            for f in self.saturated:
+                f[...] = np.where(which, False, f)
         self._reset_pid(which)
-
-    def _sample(self, counts_left: Any, counts_right: Any) -> None:
-        self.ticks += 1
-        self.counts[0] = counts_left
-        self.counts[1] = counts_right
-        prev = self._prev_counts
-        if prev is None:
-            self._prev_counts = [counts_left, counts_right]
-        else:
-            k = self._rad_per_count_tick
-            meas = self.measured_rad_s
-            meas[0] = (counts_left - prev[0]) * k
-            meas[1] = (counts_right - prev[1]) * k
-            prev[0] = counts_left
-            prev[1] = counts_right
 
     def _tick_float(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
         """One timer interrupt: sample encoders, run the PIDs, return the duties, on the
@@ -307,29 +318,47 @@ class DsPicFirmware:
 
     def _tick_array(self, counts_left: np.ndarray, counts_right: np.ndarray, *,
                     now_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """`_tick_float` for N robots: the robots that are not armed keep their PID state
-        and get duty 0, as the single firmware returns early for them."""
-        self._sample(counts_left, counts_right)
-        if self._last_command_us is None or round(now_s * 1e6) - self._last_command_us > self._watchdog_us:
-            trip = self.armed.copy()
+        """`_tick_float` for N robots, by the same expressions over numpy columns of the
+        state: the robots that are not armed keep their PID state and get duty 0, as the
+        single firmware returns early for them."""
+        v = self._v
+        v["ticks"] += 1
+        counts, meas, prev = self.counts, self.measured_rad_s, v["prev"]
+        counts[0][...] = counts_left
+        counts[1][...] = counts_right
+        if v["has_prev"][0]:
+            k = self._rad_per_count_tick
+            meas[0][...] = (counts_left - prev[:, 0]) * k
+            meas[1][...] = (counts_right - prev[:, 1]) * k
+        else:
+            v["has_prev"] = True
+        prev[:, 0] = counts_left
+        prev[:, 1] = counts_right
+        last = self._last_command_us
+        if last is None or round(now_s * 1e6) - last > self._watchdog_us:
+            trip = self.armed
             if trip.any():
                 self.watchdog_tripped = self.watchdog_tripped | trip
                 self._disarm(trip)
         armed = self.armed
         if not armed.any():
-            return self.duty[0], self.duty[1]
-        p, sp, meas = self._pid, self.setpoint_rad_s, self.measured_rad_s
+            return self.duty[0].copy(), self.duty[1].copy()
+        p, sp = self._pid, self.setpoint_rad_s
+        ig, dv, pe = self._integ, self._deriv, self._perr
         every = armed.all()  # the usual case: no robot to hold back, no masking
         for i in (0, 1):
-            u, new = pid_step(sp[i] - meas[i], self._state[i], p)
+            u, new = pid_step(sp[i] - meas[i], PIDState(ig[:, i], dv[:, i], pe[:, i]), p)
             sat = (u >= p.u_max) | (u <= p.u_min)
             if every:
-                self._state[i], self.duty[i], self.saturated[i] = new, u, sat
+                ig[:, i], dv[:, i], pe[:, i] = new
+                self.duty[i][...] = u
+                self.saturated[i][...] = sat
             else:
-                self._state[i] = PIDState(*(np.where(armed, a, b) for a, b in zip(new, self._state[i], strict=True)))
-                self.duty[i] = np.where(armed, u, 0.0)
-                self.saturated[i] = np.where(armed, sat, self.saturated[i])
-        return self.duty[0], self.duty[1]
+                for col, value in zip((ig, dv, pe), new, strict=True):
+                    col[:, i] = np.where(armed, value, col[:, i])
+                self.duty[i][...] = np.where(armed, u, 0.0)
+                self.saturated[i][...] = np.where(armed, sat, self.saturated[i])
+        return self.duty[0].copy(), self.duty[1].copy()
 
     @property
     def last_command_s(self) -> float | None:
