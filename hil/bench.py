@@ -346,6 +346,7 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     long_hil = None if quick else long_run_rss(["hil", "line", "--speed", "10"], (700.0, 1400.0), hours=2.0)
     import rerun
 
+    from twin import kernel
     from twin.model import load_robot
 
     num = load_robot("scene").numerics
@@ -386,6 +387,9 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
         "control_rate_hz": num["control_rate_hz"],
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
                     "mujoco": mujoco.__version__, "numpy": np.__version__, "rerun_sdk": rerun.__version__},
+        # which plant the sim and batch figures ran on: the figures differ by a tenth
+        "compiled_plant": kernel.load() is not None,
+        "compiled_plant_why_not": kernel.why_not,
     }
 
 
@@ -447,6 +451,8 @@ def format_table(f: dict[str, Any]) -> str:
                          f"{runs}: {x['growth_mb_per_hour']:+.1f} MB/h (<= 300 MB)", v(name)))
     head = (f"twin bench: {f['scenario']}, {f['simulated_s']:g} s simulated, timestep {f['timestep_s'] * 1e3:g} ms; "
             f"{m['cpu']}, {m['cores']} cores; mujoco {m['mujoco']}, numpy {m['numpy']}, rerun-sdk {m['rerun_sdk']}")
+    head += ("\n  plant: compiled (twin/csrc/plant.c)" if f.get("compiled_plant")
+             else f"\n  plant: Python ({f.get('compiled_plant_why_not')})")
     if f["quick"]:
         head += "\n  quick mode: 10 s runs, indicative only; the targets are for the full run"
     w = [max(len(r[i]) for r in rows) for i in range(3)]

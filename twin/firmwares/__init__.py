@@ -21,6 +21,12 @@ The interface (ros2_control's `read()`/`write()` split, seen from the robot's si
   own command units there).
 Every implementation takes `n=None` (one robot, Python floats: the fast path of
 `twin sim`) or `n=N` (numpy arrays of N robots, the batch), with the same arithmetic.
+Optionally, a compiled tick: `KERNEL_TICK` names a C function of twin/csrc/plant.c
+(`void tick(void *state, int64 cl, int64 cr, double now_s, double *duty_l, double *duty_r)`)
+and `kernel_state` is the ctypes struct (one robot) or array of N structs it ticks, the
+same memory the Python tick works on; `twin.plant.Plant` then steps the ticks in C where
+no disturbance acts, and the tests hold the two paths to the last bit. Without them (the
+C core's SIL firmware, ROSArduinoBridge's) every tick runs in Python.
 
 Kinds: `dspic` (the paper's: a float PI at 200 Hz, our binary protocol; `twin.firmwares.dspic`)
 and whatever registers itself in `FIRMWARES`.
