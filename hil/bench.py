@@ -3,7 +3,8 @@
     figures = run_bench(quick=False)      # the dictionary `twin bench --json` prints
 
 Figures, each timing the median of at least 5 repetitions after a warm-up (with min and
-max), all in this one process so they are ratios taken side by side:
+max), all in this one process so they are ratios taken side by side (the first four in
+rounds of one run each, `time_loops`):
 1. `raw`: the scene of the scenario, its timestep and simulated duration, stepped by
    `mj_step` alone (one call, `nstep` = every step of the run) under constant controls:
    the physics limit for this model on this machine.
@@ -59,23 +60,24 @@ def _scenario(duration_s: float | None):
     return load_scenario(SCENARIO, [f"duration_s={duration_s!r}"] if duration_s else [])
 
 
-def time_raw(duration_s: float | None, reps: int) -> tuple[list[float], dict[str, Any]]:
+def _raw(duration_s: float | None) -> tuple[Any, dict[str, Any]]:
+    """One timed run of bare mj_step under constant controls, and what it stepped."""
     from twin.model import load_robot
 
     sc = _scenario(duration_s)
     robot = load_robot(sc.model, timestep_s=sc.physics_timestep_s)
     m, d = robot.model, robot.data
     n = round(sc.duration_s / m.opt.timestep)
-    out = []
-    for i in range(reps + 1):
+
+    def once() -> float:
         robot.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
         d.ctrl[robot.left.actuator] = 4.0  # volts: a slow arc, like the paper's runs
         d.ctrl[robot.right.actuator] = 5.0
         t = time.perf_counter()
         mujoco.mj_step(m, d, nstep=n)
-        if i:
-            out.append(time.perf_counter() - t)
-    return out, {"timestep_s": float(m.opt.timestep), "steps": n, "duration_s": sc.duration_s}
+        return time.perf_counter() - t
+
+    return once, {"timestep_s": float(m.opt.timestep), "steps": n, "duration_s": sc.duration_s}
 
 
 def _recorded_controls(duration_s: float | None) -> tuple[np.ndarray, Any, int]:
@@ -102,15 +104,16 @@ def _recorded_controls(duration_s: float | None) -> tuple[np.ndarray, Any, int]:
     return np.array(volts[1:]), sim.robot, sim.plant.steps_per_tick
 
 
-def time_replay(duration_s: float | None, reps: int) -> list[float]:
-    """mj_step replaying the sim's own recorded controls, one call per firmware tick."""
+def _replay(duration_s: float | None) -> Any:
+    """One timed run of mj_step replaying the sim's own recorded controls, one call per
+    firmware tick."""
     volts, robot, nstep = _recorded_controls(duration_s)
     sc = _scenario(duration_s)
     m, d = robot.model, robot.data
     al, ar = robot.left.actuator, robot.right.actuator
     rows = volts.tolist()
-    out = []
-    for i in range(reps + 1):
+
+    def once() -> float:
         robot.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
         ctrl, step = d.ctrl, mujoco.mj_step
         t = time.perf_counter()
@@ -118,27 +121,45 @@ def time_replay(duration_s: float | None, reps: int) -> list[float]:
             ctrl[al] = vl
             ctrl[ar] = vr
             step(m, d, nstep=nstep)
-        if i:
-            out.append(time.perf_counter() - t)
-    return out
+        return time.perf_counter() - t
+
+    return once
 
 
-def time_sim(duration_s: float | None, reps: int, *, rrd: bool) -> list[float]:
+def _sim(duration_s: float | None, *, rrd: Path | None) -> Any:
+    """One timed `twin sim` run in process (building the Simulation included)."""
     from twin.sim import Simulation
 
-    out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(reps + 1):
-            sinks = []
-            t = time.perf_counter()
-            if rrd:
-                from twin.rerun_log import RerunSink, RerunTargets
+    def once() -> float:
+        sinks = []
+        t = time.perf_counter()
+        if rrd is not None:
+            from twin.rerun_log import RerunSink, RerunTargets
 
-                sinks = [RerunSink(RerunTargets(rrd=Path(tmp) / f"b{i}.rrd"), recording_name=SCENARIO)]
-            Simulation(_scenario(duration_s), sinks=sinks).run()
-            if i:
-                out.append(time.perf_counter() - t)
-    return out
+            sinks = [RerunSink(RerunTargets(rrd=rrd), recording_name=SCENARIO)]
+        Simulation(_scenario(duration_s), sinks=sinks).run()
+        return time.perf_counter() - t
+
+    return once
+
+
+def time_loops(duration_s: float | None, reps: int) -> tuple[dict[str, list[float]], dict[str, Any]]:
+    """raw, replay, sim and sim+rrd timed in rounds, one run of each a round, after a
+    warm-up round: a slow spell of the machine (another tenant of a shared host) then
+    falls on the four alike, not on one figure's block. Timed one block after another,
+    one bench run measured raw at 1.285 s [1.135, 1.337] while replay, the same physics
+    plus Python, took 1.072 s."""
+    with tempfile.TemporaryDirectory() as tmp:
+        raw, info = _raw(duration_s)
+        runs = {"raw": raw, "replay": _replay(duration_s), "sim": _sim(duration_s, rrd=None),
+                "rrd": _sim(duration_s, rrd=Path(tmp) / "b.rrd")}
+        out: dict[str, list[float]] = {k: [] for k in runs}
+        for i in range(reps + 1):
+            for k, once in runs.items():
+                t = once()
+                if i:
+                    out[k].append(t)
+    return out, info
 
 
 def time_batch(n: int, duration_s: float, reps: int, *, scenario=None) -> tuple[list[float], list[float]]:
@@ -314,14 +335,9 @@ def run_bench(*, quick: bool = False, progress=None) -> dict[str, Any]:
     duration = 10.0 if quick else None
     reps = 5
     say = progress or (lambda _msg: None)
-    say("raw MuJoCo stepping")
-    raw, info = time_raw(duration, reps)
-    say("replaying the sim's own controls")
-    replay = time_replay(duration, reps)
-    say("twin sim")
-    sim = time_sim(duration, reps, rrd=False)
-    say("twin sim with a .rrd file")
-    rrd = time_sim(duration, reps, rrd=True)
+    say("raw MuJoCo stepping, the replay of the sim's controls, twin sim, and twin sim with a .rrd file, in rounds")
+    loops, info = time_loops(duration, reps)
+    raw, replay, sim, rrd = loops["raw"], loops["replay"], loops["sim"], loops["rrd"]
     say("twin hil against twin emulate at 1 kHz")
     hil = time_hil(2.0 if quick else 10.0)
     say("64 robots in one batch")
