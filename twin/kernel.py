@@ -18,6 +18,11 @@ With no compiler, a build that fails, or `TWIN_KERNEL=python` in the environment
 returns None and everything runs in Python: the same numbers, slower. The library is
 loaded with `ctypes.PyDLL`: the GIL stays held through `tw_advance`, since MuJoCo's
 warning callback is the bindings' Python handler.
+
+One difference remains: a MuJoCo fatal error (`mju_error`, which the bindings turn into
+`mujoco.FatalError` around their own calls) inside the compiled loop meets MuJoCo's
+default handler, which prints `ERROR: ...` and exits the process with status 1. None of
+this model's runs raises one; a divergence is a warning, and is reported as in Python.
 """
 
 from __future__ import annotations
