@@ -12,17 +12,20 @@ order in IEEE doubles, so a run on it equals the Python path's to the last bit
 where a disturbance acts or encoder noise is drawn, tick by tick.
 
 How it behaves: built on first use with the C compiler (`twin.cbuild`, cached under
-~/.cache/diffbot-twin, about a second once), against the headers and the library that the
+~/.cache/diffbot-twin, 0.4 s once), against the headers and the library that the
 installed `mujoco` wheel ships, so the kernel's `mj_step` is the very one the bindings call.
 With no compiler, a build that fails, or `TWIN_KERNEL=python` in the environment, `load()`
 returns None and everything runs in Python: the same numbers, slower. The library is
-loaded with `ctypes.PyDLL`: the GIL stays held through `tw_advance`, since MuJoCo's
-warning callback is the bindings' Python handler.
+loaded with `ctypes.PyDLL`, so the GIL stays held through a call: the firmware's state
+and the plant's arrays are Python's too, and no other thread may write them mid-tick (the
+bindings' own `mj_step` releases it; this loop does not). Other threads (the HIL link's reader) wait
+for one call, about 70 us for a control period of the hypotrochoid.
 
-One difference remains: a MuJoCo fatal error (`mju_error`, which the bindings turn into
-`mujoco.FatalError` around their own calls) inside the compiled loop meets MuJoCo's
-default handler, which prints `ERROR: ...` and exits the process with status 1. None of
-this model's runs raises one; a divergence is a warning, and is reported as in Python.
+One difference remains: a MuJoCo fatal error inside the compiled loop meets MuJoCo's
+default handler, which prints `ERROR: ...` and exits the process with status 1, where
+the bindings' own calls raise `mujoco.FatalError`. That includes a Python warning
+handler that raises (the bindings turn its exception into `mju_error`). None of this
+model's runs raises one; a divergence is a warning, and is reported as in Python.
 """
 
 from __future__ import annotations
@@ -153,14 +156,45 @@ def load() -> ctypes.PyDLL | None:
     lib.tw_dspic_tick.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_double,
                                   ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double)]
     lib.tw_dspic_tick.restype = None
-    for name, struct in (("tw_dspic_size", DsPicState), ("tw_plant_size", PlantState),
-                         ("tw_batch_size", BatchState)):
-        getattr(lib, name).restype = ctypes.c_size_t
-        if getattr(lib, name)() != ctypes.sizeof(struct):
-            why_not = f"the compiled plant's {name[3:-5]} struct is not twin.kernel's {struct.__name__}"
-            return None
+    bad = layout_mismatch(lib)
+    if bad:
+        why_not = bad
+        return None
     _LIB = lib
     return lib
+
+
+def layout_mismatch(lib: ctypes.CDLL, structs: dict[str, type[ctypes.Structure]] | None = None) -> str | None:
+    """None when each ctypes structure (by default this module's three) has its C struct's
+    size and field offsets; else a line naming the first thing that differs."""
+    structs = structs or {"dspic": DsPicState, "plant": PlantState, "batch": BatchState}
+    for c_name, struct in structs.items():
+        py_name = struct.__name__
+        size = getattr(lib, f"tw_{c_name}_size")
+        size.restype = ctypes.c_size_t
+        if size() != ctypes.sizeof(struct):
+            return (f"the compiled plant's tw_{c_name} is {size()} bytes, "
+                    f"twin.kernel's {py_name} {ctypes.sizeof(struct)}")
+        # read up to its NULL name only: the 64 is a bound, not the table's length
+        table = (_CField * 64).in_dll(lib, f"tw_{c_name}_fields")
+        c_fields = {}
+        for f in table:
+            if f.name is None:
+                break
+            c_fields[f.name.decode()] = f.offset
+        names = [f[0] for f in struct._fields_]
+        if sorted(names) != sorted(c_fields):
+            return (f"the compiled plant's tw_{c_name} has fields {sorted(c_fields)}, "
+                    f"twin.kernel's {py_name} {sorted(names)}")
+        for name in names:
+            if getattr(struct, name).offset != c_fields[name]:
+                return (f"the compiled plant's tw_{c_name}.{name} is at byte {c_fields[name]}, "
+                        f"twin.kernel's at {getattr(struct, name).offset}")
+    return None
+
+
+class _CField(ctypes.Structure):
+    _fields_ = [("name", ctypes.c_char_p), ("offset", ctypes.c_size_t)]
 
 
 def tick_address(lib: ctypes.PyDLL, name: str) -> int:

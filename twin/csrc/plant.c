@@ -10,8 +10,10 @@
  * (built with -ffp-contract=off, so no fused multiply-add rounds differently): a run on this
  * path equals the Python path's to the last bit, which tests/test_kernel.py holds for every
  * built-in scenario. Where the Python path does something this file does not (a disturbance
- * acting, encoder noise drawn from numpy's generator), tw_advance stops at that tick and
- * returns TW_PYTHON, and Python carries on from the step and tick it left.
+ * acting, encoder noise drawn from numpy's generator), Python keeps the tick: the caller
+ * does not call tw_advance while one acts or noise is on, and tw_advance itself stops at
+ * the tick the next disturbance starts (TW_PYTHON), so that Python carries on from the step
+ * and tick it left. Called otherwise, it would step a disturbance's ticks without it.
  *
  * The firmware is a plug-in here too: tw_advance calls the tick through a pointer, with the
  * firmware's own state struct; tw_dspic_tick is the paper's firmware
@@ -53,9 +55,28 @@ typedef struct {
 
 enum { TW_DONE = 0, TW_DIVERGED = 1, TW_PYTHON = 2 };
 
-/* the layouts, which twin/kernel.py holds its ctypes structures to before the first call */
+/* the layouts by field name, which twin/kernel.py holds its ctypes structures to before the
+ * first call: sizes, or offsets by position, would not see two fields of one type swapped */
 size_t tw_dspic_size(void) { return sizeof(tw_dspic); }
 size_t tw_plant_size(void) { return sizeof(tw_plant); }
+typedef struct {
+  const char *name; /* NULL ends a table */
+  size_t offset;
+} tw_field;
+#define OFF(T, f) {#f, offsetof(T, f)}
+const tw_field tw_dspic_fields[] = {
+    OFF(tw_dspic, sp), OFF(tw_dspic, meas), OFF(tw_dspic, duty), OFF(tw_dspic, integ), OFF(tw_dspic, deriv),
+    OFF(tw_dspic, perr), OFF(tw_dspic, rad_per_count_tick), OFF(tw_dspic, kp), OFF(tw_dspic, ki),
+    OFF(tw_dspic, kd), OFF(tw_dspic, dt), OFF(tw_dspic, umin), OFF(tw_dspic, umax), OFF(tw_dspic, nfilt),
+    OFF(tw_dspic, counts), OFF(tw_dspic, prev), OFF(tw_dspic, last_cmd_us), OFF(tw_dspic, watchdog_us),
+    OFF(tw_dspic, ticks), OFF(tw_dspic, armed), OFF(tw_dspic, tripped), OFF(tw_dspic, has_prev),
+    OFF(tw_dspic, has_cmd), OFF(tw_dspic, sat), OFF(tw_dspic, pad_), {NULL, 0}};
+const tw_field tw_plant_fields[] = {
+    OFF(tw_plant, m), OFF(tw_plant, d), OFF(tw_plant, fw), OFF(tw_plant, tick), OFF(tw_plant, counts_per_rad),
+    OFF(tw_plant, supply_v), OFF(tw_plant, vf), OFF(tw_plant, gear_k), OFF(tw_plant, period_s),
+    OFF(tw_plant, next_start_s), OFF(tw_plant, step_count), OFF(tw_plant, ticks), OFF(tw_plant, steps_per_tick),
+    OFF(tw_plant, qpos_l), OFF(tw_plant, qpos_r), OFF(tw_plant, dof_l), OFF(tw_plant, dof_r),
+    OFF(tw_plant, act_l), OFF(tw_plant, act_r), OFF(tw_plant, open_circuit), OFF(tw_plant, pad_), {NULL, 0}};
 
 /* Python's max(a, b) and min(a, b): the first argument unless the second is strictly beyond */
 static double py_max(double a, double b) { return b > a ? b : a; }
@@ -187,6 +208,11 @@ typedef struct {
 } tw_batch;
 
 size_t tw_batch_size(void) { return sizeof(tw_batch); }
+const tw_field tw_batch_fields[] = {
+    OFF(tw_batch, fw), OFF(tw_batch, tick), OFF(tw_batch, qpos), OFF(tw_batch, ctrl),
+    OFF(tw_batch, counts_per_rad), OFF(tw_batch, supply_v), OFF(tw_batch, now_s), OFF(tw_batch, n),
+    OFF(tw_batch, row), OFF(tw_batch, qpos_l), OFF(tw_batch, qpos_r), OFF(tw_batch, act_l), OFF(tw_batch, act_r),
+    {NULL, 0}};
 
 void tw_batch_tick(tw_batch *b) {
   double tt = b->now_s;
