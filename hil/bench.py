@@ -86,8 +86,8 @@ def _recorded_controls(duration_s: float | None) -> tuple[np.ndarray, Any, int]:
     from twin.sim import Simulation
 
     sim = Simulation(_scenario(duration_s))
-    # the Python plant calls the tick this wraps; the compiled one would not, and applies
-    # the same volts to the last bit (tests/test_kernel.py)
+    # the Python plant calls the tick this wraps (a wrapped tick keeps the compiled plant
+    # off by itself; said here too), and applies the same volts to the last bit
     sim.plant.use_kernel(False)
     fw, supply = sim.firmware, sim.plant.supply_v
     inner = fw.tick

@@ -29,11 +29,15 @@ def _both(make):
     return fast.run(), slow.run()
 
 
+def _bits(x):
+    """The float64s as their bit patterns: a zero's sign and a NaN count, not a tolerance."""
+    return np.ascontiguousarray(x).view(np.uint64)
+
+
 def _same_table(a, b):
     ta, tb = a.record.table[:a.record.rows], b.record.table[:b.record.rows]
     assert ta.shape == tb.shape
-    # bit for bit, NaN where NaN: not a tolerance
-    assert np.array_equal(ta, tb, equal_nan=True)
+    assert np.array_equal(_bits(ta), _bits(tb))
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN))
@@ -87,7 +91,7 @@ def test_the_c_tick_is_the_python_tick_in_every_branch(gains):
     py, c = _python_and_c_firmware(**gains)
     rng = np.random.default_rng(7)
     counts = np.zeros(2, dtype=np.int64)
-    branches = {"tripped": 0, "saturated": 0, "rearmed": 0}
+    branches = {"tripped": 0, "saturated": 0, "rearmed": 0, "clamped_high": 0, "clamped_low": 0}
     for k in range(4000):
         now = k / 200.0
         # commands at 100 Hz, with gaps past the 0.2 s watchdog now and then
@@ -98,12 +102,18 @@ def test_the_c_tick_is_the_python_tick_in_every_branch(gains):
                 fw.command(sp[0], sp[1], now_s=now)
             branches["rearmed"] += not was
         counts += rng.integers(-400, 400, 2)
+        before = py.pid_states
         a = py.tick(int(counts[0]), int(counts[1]), now_s=now)
         b = _c_tick(lib, c, int(counts[0]), int(counts[1]), now)
         assert a == b, k
         assert bytes(py.kernel_state) == bytes(c.kernel_state), k
         branches["tripped"] += py.watchdog_tripped
         branches["saturated"] += any(py.saturated)
+        # an anti-windup clamp: the integral kept short of integral0 + ki error dt
+        p = py._pid
+        for st0, st in zip(before, py.pid_states, strict=True):
+            if py.armed and st.integral != st0.integral + p.ki * st.prev_error * p.dt_s:
+                branches["clamped_high" if st.prev_error > 0 else "clamped_low"] += 1
     assert all(branches.values()), branches
 
 
@@ -144,10 +154,16 @@ def test_twin_kernel_python_runs_without_the_compiled_plant():
     assert out.stdout.split() == ["True", "True", "TWIN_KERNEL=python"]
 
 
-def test_the_structs_match_the_c_layout():
+def test_the_structs_match_the_c_layout_field_by_field():
     lib = kernel.load()
-    assert lib.tw_dspic_size() == kernel.ctypes.sizeof(kernel.DsPicState)
-    assert lib.tw_plant_size() == kernel.ctypes.sizeof(kernel.PlantState)
+    assert kernel.layout_mismatch(lib) is None
+    # and the check sees two fields of one type swapped, which sizes alone would not
+    fields = list(kernel.DsPicState._fields_)
+    i, j = [n for n, _ in fields].index("kp"), [n for n, _ in fields].index("ki")
+    fields[i], fields[j] = fields[j], fields[i]
+    swapped = type("DsPicState", (kernel.ctypes.Structure,), {"_fields_": fields})
+    line = kernel.layout_mismatch(lib, {"dspic": swapped})
+    assert line is not None and "tw_dspic.ki" in line, line
 
 
 def test_a_firmware_reset_keeps_the_compiled_plant_on_the_same_state():
@@ -177,7 +193,7 @@ def test_a_batch_on_the_c_tick_is_the_numpy_batch_to_the_last_bit(monkeypatch):
     monkeypatch.setenv("TWIN_KERNEL", "python")
     slow = BatchRun(sc, vary).run()
     for col, v in slow.log.items():
-        assert np.array_equal(fast.log[col], v, equal_nan=True), col
+        assert np.array_equal(_bits(fast.log[col]), _bits(v)), col
     # the block acted, and the robots differ
     assert fast.metrics[0]["disturbances"][0]["peak_path_error_m"] > 0
     assert not np.array_equal(fast.log["x"][:, 0], fast.log["x"][:, 2])
@@ -193,3 +209,28 @@ def test_a_batch_binds_the_c_tick_unless_told_not_to(monkeypatch):
     assert Plant(robot, DsPicFirmware(cfg, n=3), n=3)._kbatch is not None
     monkeypatch.setenv("TWIN_KERNEL", "python")
     assert Plant(robot, DsPicFirmware(cfg, n=3), n=3)._kbatch is None
+
+
+def test_a_wrapped_or_overridden_tick_keeps_the_compiled_plant_off():
+    """The C tick stands in for this class's tick only: a wrapper (twin bench records the
+    duties so) or a subclass's own tick must be called, on one robot and on N."""
+    sim = Simulation(load_scenario("circle", ["duration_s=1"]))
+    calls = []
+    inner = sim.firmware.tick
+
+    def tick(cl, cr, *, now_s):
+        calls.append(now_s)
+        return inner(cl, cr, now_s=now_s)
+
+    sim.firmware.tick = tick
+    sim.run()
+    assert len(calls) == 200 + 1  # every tick of the 1 s at 200 Hz, and the power-up sample
+
+    class Halved(DsPicFirmware):
+        def _tick_float(self, counts_left, counts_right, *, now_s):
+            dl, dr = super()._tick_float(counts_left, counts_right, now_s=now_s)
+            return 0.5 * dl, 0.5 * dr
+
+    cfg = DsPicConfig(encoder_cpr=6400, rate_hz=200.0, supply_voltage_v=12.0, watchdog_s=0.2)
+    assert DsPicFirmware(cfg).kernel_state is not None
+    assert Halved(cfg).kernel_state is None and Halved(cfg, n=2).kernel_state is None

@@ -34,6 +34,7 @@ import numpy as np
 
 from controllers._ops import wrap_angle
 
+from . import kernel
 from .config import divides
 from .errors import ScenarioError, SimulationDiverged
 from .model import Robot
@@ -92,7 +93,9 @@ class Plant:
         if n is None:
             self.base_frictionloss = tuple(float(v) for v in self.base_frictionloss)
             self.base_friction = tuple(float(v) for v in self.base_friction)
-        # what disturbances change; the tick reads these every period
+        # what disturbances change; the tick reads these every period. Change them only from
+        # a disturbance's start, during or stop: the plant copies them to its compiled loop
+        # after those (_sync_kernel), not at each of its calls
         self.voltage_factor: list[Any] = [1.0, 1.0]
         self.open_circuit: list[Any] = [False, False]
         self.encoder_noise_std: list[Any] = [0.0, 0.0]
@@ -218,17 +221,19 @@ class Plant:
         else `_kernel` stays None and every tick runs in Python."""
         self._kernel = self._kbatch = None
         fw = self.firmware
+        # the tick the C one stands in for: a tick wrapped or replaced later (twin bench
+        # records the duties so) keeps the compiled plant off, as it would not call it
+        self._ktick = fw.tick
         name, state = getattr(fw, "KERNEL_TICK", None), getattr(fw, "kernel_state", None)
         if name is None or state is None:
             return
-        from . import kernel
-
         lib = kernel.load()
         if lib is None:
             return
         if self.n is not None:
-            self._bind_batch_kernel(lib, kernel, name, state)
+            self._bind_batch_kernel(lib, name, state)
             return
+        # the config's constants, copied once: nothing changes them after construction
         ks = self._kstate = kernel.PlantState()
         ks.m, ks.d, ks.fw = self.model._address, self.data._address, ctypes.addressof(state)
         ks.tick = kernel.tick_address(lib, name)
@@ -242,7 +247,7 @@ class Plant:
         self._kernel_state = state  # the struct's owner: the address above stays valid
         self._sync_kernel()
 
-    def _bind_batch_kernel(self, lib: Any, kernel: Any, name: str, state: Any) -> None:
+    def _bind_batch_kernel(self, lib: Any, name: str, state: Any) -> None:
         qpos, ctrl = self.qpos, self.ctrl
         # the batch's state rows: qpos and ctrl are views of the same (N, nstate) rows
         rows_ok = (qpos.strides[0] == ctrl.strides[0] and qpos.strides[1] == ctrl.strides[1] == 8
@@ -285,10 +290,12 @@ class Plant:
         (and it hands back the tick where one starts). The Python loop below is the same
         arithmetic; what it reads is bound once per call, since attribute lookups and a
         call per tick would be a tenth of the Python time."""
-        if self._kernel is not None and not self.active and not self._noisy and n_steps <= 2**31 - 1:
+        if (self._kernel is not None and not self.active and not self._noisy and n_steps <= kernel.MAX_STEPS
+                and self.firmware.tick is self._ktick):
             ks, end = self._kstate, self.step_count + n_steps
             ks.step_count, ks.ticks = self.step_count, self.ticks
-            status = self._kernel(self._kref, n_steps)
+            # int(): without argtypes ctypes converts a Python int only (not numpy's)
+            status = self._kernel(self._kref, int(n_steps))
             self.step_count, self.ticks = ks.step_count, ks.ticks
             if status == 0:
                 return
@@ -342,6 +349,8 @@ class Plant:
         oc, vf, supply, fw = self.open_circuit, self.voltage_factor, self.supply_v, self.firmware
         spt, period = self.steps_per_tick, self.firmware_period_s
         kb, kbref, kbs = self._kbatch, getattr(self, "_kbref", None), getattr(self, "_kbstate", None)
+        if fw.tick is not self._ktick:
+            kb = None
         s, end = self.step_count, self.step_count + n_steps
         while s < end:
             if s == self.ticks * spt:

@@ -12,8 +12,9 @@ The interface (ros2_control's `read()`/`write()` split, seen from the robot's si
 - writes to the plant, each tick: a duty per wheel in [-1, 1], the fraction of the
   supply the H-bridge applies (the plant multiplies, and applies motor faults);
 - state, readable between ticks: `counts`, `measured_rad_s`, `duty`, `saturated`
-  (two-element lists), `armed`, `watchdog_tripped`; never wire bits: an emulator maps
-  the state to its own protocol's status;
+  (two-element sequences, which compare equal to lists; the paper's firmware hands out
+  live views of its state, so copy what you keep), `armed`, `watchdog_tripped`; never
+  wire bits: an emulator maps the state to its own protocol's status;
 - `host_driver()`: the host side of its dialect, in process (what `twin sim` and the
   batch call each control period): `counts(plant)` (what the host would receive: the
   paper's firmware reports the last tick's sample, ROSArduinoBridge reads the counters

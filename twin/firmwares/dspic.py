@@ -184,7 +184,11 @@ class DsPicFirmware:
 
     @property
     def kernel_state(self) -> DsPicState | ctypes.Array | None:
-        """The state the compiled plant ticks: one struct, or the array of N."""
+        """The state the compiled plant ticks: one struct, or the array of N. None for a
+        subclass with its own tick, which the C tick (this class's) would not be."""
+        cls = type(self)
+        if cls._tick_float is not DsPicFirmware._tick_float or cls._tick_array is not DsPicFirmware._tick_array:
+            return None
         return self._c if self.n is None else self._cn
 
     @property
