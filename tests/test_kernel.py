@@ -234,3 +234,23 @@ def test_a_wrapped_or_overridden_tick_keeps_the_compiled_plant_off():
     cfg = DsPicConfig(encoder_cpr=6400, rate_hz=200.0, supply_voltage_v=12.0, watchdog_s=0.2)
     assert DsPicFirmware(cfg).kernel_state is not None
     assert Halved(cfg).kernel_state is None and Halved(cfg, n=2).kernel_state is None
+
+
+def test_with_no_compiled_plant_the_state_stays_in_python_and_runs_the_same(monkeypatch):
+    """TWIN_KERNEL=python (as with no C compiler): the firmware keeps its Python-object
+    state, which ticks faster in Python than the ctypes struct, and the run is the
+    compiled one to the last bit; a reboot zeroes that state in place."""
+    from twin.firmwares.dspic import _PyState
+
+    sc = ["duration_s=6", "disturbances.0.start_s=2.0", "disturbances.0.duration_s=1.0"]
+    fast = Simulation(load_scenario("lissajous", sc))
+    assert fast.plant._kernel is not None and not isinstance(fast.firmware._c, _PyState)
+    monkeypatch.setenv("TWIN_KERNEL", "python")
+    slow = Simulation(load_scenario("lissajous", sc))
+    assert slow.plant._kernel is None and isinstance(slow.firmware._c, _PyState)
+    _same_table(fast.run(), slow.run())
+    fw = slow.firmware
+    duty, counts = fw.duty, fw.counts
+    assert fw.ticks > 0 and duty != [0.0, 0.0]
+    fw.reset()
+    assert fw.duty is duty and duty == [0.0, 0.0] and counts == [0, 0] and fw.ticks == 0 and not fw.armed

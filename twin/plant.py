@@ -224,11 +224,11 @@ class Plant:
         # the tick the C one stands in for: a tick wrapped or replaced later (twin bench
         # records the duties so) keeps the compiled plant off, as it would not call it
         self._ktick = fw.tick
-        name, state = getattr(fw, "KERNEL_TICK", None), getattr(fw, "kernel_state", None)
-        if name is None or state is None:
-            return
-        lib = kernel.load()
-        if lib is None:
+        name = getattr(fw, "KERNEL_TICK", None)
+        lib = kernel.load() if name is not None else None
+        # asked only with a library at hand: asking moves a firmware's state into C memory
+        state = getattr(fw, "kernel_state", None) if lib is not None else None
+        if state is None:
             return
         if self.n is not None:
             self._bind_batch_kernel(lib, name, state)

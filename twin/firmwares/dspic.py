@@ -83,6 +83,37 @@ class DsPicConfig:
 
 
 
+class _PyState:
+    """`DsPicState`'s fields as Python values: a firmware's one-robot state until a
+    compiled plant asks for it (`DsPicFirmware.kernel_state`), and for good where none
+    runs (no C compiler, `TWIN_KERNEL=python`). A slot or list read costs the Python tick
+    a third of a ctypes field read: `twin sim` on Python alone took 1.478 s on the ctypes
+    state, against 1.387 s before it."""
+
+    __slots__ = tuple(name for name, _ in DsPicState._fields_)
+
+    def __init__(self) -> None:
+        for name, t in DsPicState._fields_:
+            setattr(self, name, [t._type_().value] * t._length_ if issubclass(t, ctypes.Array) else t().value)
+
+    def zero(self) -> None:
+        """Every field zero, the lists in place (callers keep them)."""
+        for name, t in DsPicState._fields_:
+            if issubclass(t, ctypes.Array):
+                getattr(self, name)[:] = [t._type_().value] * t._length_
+            else:
+                setattr(self, name, t().value)
+
+    def to_struct(self) -> DsPicState:
+        c = DsPicState()
+        for name, t in DsPicState._fields_:
+            if issubclass(t, ctypes.Array):
+                getattr(c, name)[:] = getattr(self, name)
+            else:
+                setattr(c, name, getattr(self, name))
+        return c
+
+
 class _InState:
     """A firmware attribute that lives in the C state: for one robot a field of `_c` (a
     `twin.kernel.DsPicState`), for N a column of `_v` (the numpy view of N of them). Reads
@@ -115,8 +146,10 @@ class DsPicFirmware:
 
     The state lives in C structs (`twin.kernel.DsPicState`, one per robot), which this
     class's Python ticks and the compiled plant's C tick (twin/csrc/plant.c) both work on
-    in place. `counts`, `measured_rad_s`, `duty`, `saturated` and `setpoint_rad_s` are
-    two-element views of it: live, so bind them once and copy what you keep."""
+    in place; one robot's stays in Python objects with the same fields until a compiled
+    plant asks for it. `counts`, `measured_rad_s`, `duty`, `saturated` and
+    `setpoint_rad_s` are two-element views of it: live, so bind them once (after the
+    plant is built) and copy what you keep."""
 
     kind: ClassVar[str] = "dspic"
     #: the compiled plant's tick for this firmware (twin/csrc/plant.c)
@@ -129,7 +162,7 @@ class DsPicFirmware:
     def __init__(self, config: DsPicConfig, *, n: int | None = None) -> None:
         self.config = config
         self.n = n
-        self._c: DsPicState | None = None
+        self._c: DsPicState | _PyState | None = None
         self._cn: ctypes.Array | None = None
         self._v: np.ndarray | None = None
         self._pid = config.pid
@@ -148,15 +181,15 @@ class DsPicFirmware:
         if self.n is None:
             c = self._c
             if c is None:
-                self._c = c = DsPicState()
+                self._c = c = _PyState()
+            elif isinstance(c, _PyState):
+                c.zero()
             else:
                 ctypes.memset(ctypes.addressof(c), 0, ctypes.sizeof(c))
             c.rad_per_count_tick = self._rad_per_count_tick
             c.watchdog_us = self._watchdog_us
             self._params_to_state()
-            self.setpoint_rad_s, self.measured_rad_s, self.duty = c.sp, c.meas, c.duty
-            self.counts, self.saturated, self._prev = c.counts, c.sat, c.prev
-            self._integ, self._deriv, self._perr = c.integ, c.deriv, c.perr
+            self._bind_views()
             return
         cn = self._cn
         if cn is None:
@@ -170,6 +203,12 @@ class DsPicFirmware:
         sp, meas, duty, counts, sat = ([v[f][:, 0], v[f][:, 1]] for f in ("sp", "meas", "duty", "counts", "sat"))
         self.setpoint_rad_s, self.measured_rad_s, self.duty, self.counts, self.saturated = sp, meas, duty, counts, sat
         self._integ, self._deriv, self._perr = v["integ"], v["deriv"], v["perr"]
+
+    def _bind_views(self) -> None:
+        c = self._c
+        self.setpoint_rad_s, self.measured_rad_s, self.duty = c.sp, c.meas, c.duty
+        self.counts, self.saturated, self._prev = c.counts, c.sat, c.prev
+        self._integ, self._deriv, self._perr = c.integ, c.deriv, c.perr
 
     def _params_to_state(self) -> None:
         p = self._pid
@@ -189,7 +228,14 @@ class DsPicFirmware:
         cls = type(self)
         if cls._tick_float is not DsPicFirmware._tick_float or cls._tick_array is not DsPicFirmware._tick_array:
             return None
-        return self._c if self.n is None else self._cn
+        if self.n is not None:
+            return self._cn
+        if isinstance(self._c, _PyState):
+            # the state moves into C memory once, when the plant binds its compiled loop:
+            # right after the firmware is made, before anyone has taken a view of it
+            self._c = self._c.to_struct()
+            self._bind_views()
+        return self._c
 
     @property
     def _last_command_us(self) -> int | None:
