@@ -13,6 +13,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
+#: a NamedTuple built from a tuple without its keyword-parsing __new__, a third of the
+#: call: `new_tuple(PIDState, (i, d, e))`. The per-period paths build several a period
+new_tuple = tuple.__new__
+
 _SCALAR = SimpleNamespace(
     sin=math.sin,
     cos=math.cos,

@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._ops import clip, is_scalar
+from ._ops import new_tuple as _new
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,6 @@ class PIDParams:
             raise ValueError(f"PID needs u_min < u_max, got {self.u_min} and {self.u_max}")
 
 
-_new = tuple.__new__  # a NamedTuple without its keyword-parsing __new__: a third of the call
 
 
 class PIDState(NamedTuple):

@@ -21,11 +21,10 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+from ._ops import new_tuple as _new
 from .kinematics import inverse, limit_wheel_speeds, odometry_step
 from .lyapunov import LawOutput, LawState, LyapunovParams, lyapunov_control
 from .trajectories import RefSample
-
-_new = tuple.__new__  # a NamedTuple without its keyword-parsing __new__ (controllers.pid's reason)
 
 _TWO_PI = 2.0 * math.pi
 

@@ -26,6 +26,8 @@ from typing import Any, Protocol
 
 import mujoco
 
+from controllers._ops import new_tuple as _new
+
 from .config import RunConfig, resolve
 from .firmwares import make_firmware
 from .metrics import compute_metrics
@@ -34,8 +36,6 @@ from .plant import Plant
 from .record import COLUMNS, RunRecord
 from .scenario import Scenario
 from .step import ControlState, Observation, References, control_step
-
-_new = tuple.__new__  # the Observation without NamedTuple's keyword parsing: 0.2 us of 13 a period
 
 __all__ = ["COLUMNS", "Result", "Simulation", "Sink"]
 

@@ -24,13 +24,13 @@ import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from controllers._ops import new_tuple as _new
 from controllers.tracking import TrackingParams, TrackingState, tracking_step
 from controllers.trajectories import RefSample, Trajectory
 
 from .record import Record
 
 NAN = math.nan
-_new = tuple.__new__
 
 
 class Observation(NamedTuple):

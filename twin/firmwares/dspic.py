@@ -35,13 +35,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from controllers._ops import new_tuple as _new
 from controllers.pid import PIDParams, PIDState, pid_step
 from controllers.pid import pid_step_float as _pid_float
 
 from ..kernel import DsPicState
 from .base import LastCountsDriver
-
-_new = tuple.__new__
 
 
 @dataclass(frozen=True)
