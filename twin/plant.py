@@ -37,6 +37,7 @@ from controllers._ops import wrap_angle
 from . import kernel
 from .config import divides
 from .errors import ScenarioError, SimulationDiverged
+from .kernel import DIVERGED, DONE
 from .model import Robot
 
 _TWO_PI = 2.0 * math.pi
@@ -219,7 +220,7 @@ class Plant:
     def _bind_kernel(self) -> None:
         """The compiled plant (`twin.kernel`) for one robot whose firmware has a C tick;
         else `_kernel` stays None and every tick runs in Python."""
-        self._kernel = self._kbatch = None
+        self._kernel = self._kbatch = self._kbref = self._kbstate = None
         fw = self.firmware
         # the tick the C one stands in for: a tick wrapped or replaced later (twin bench
         # records the duties so) keeps the compiled plant off, as it would not call it
@@ -297,9 +298,9 @@ class Plant:
             # int(): without argtypes ctypes converts a Python int only (not numpy's)
             status = self._kernel(self._kref, int(n_steps))
             self.step_count, self.ticks = ks.step_count, ks.ticks
-            if status == 0:
+            if status == DONE:
                 return
-            if status == 1:
+            if status == DIVERGED:
                 self._diverged()
             n_steps = end - self.step_count  # a disturbance's tick: Python takes it from here
         m, d = self.model, self.data
@@ -348,7 +349,7 @@ class Plant:
         gl, gr = self._gear_k
         oc, vf, supply, fw = self.open_circuit, self.voltage_factor, self.supply_v, self.firmware
         spt, period = self.steps_per_tick, self.firmware_period_s
-        kb, kbref, kbs = self._kbatch, getattr(self, "_kbref", None), getattr(self, "_kbstate", None)
+        kb, kbref, kbs = self._kbatch, self._kbref, self._kbstate
         if fw.tick is not self._ktick:
             kb = None
         s, end = self.step_count, self.step_count + n_steps

@@ -92,25 +92,30 @@ class _PyState:
     __slots__ = tuple(name for name, _ in DsPicState._fields_)
 
     def __init__(self) -> None:
-        for name, t in DsPicState._fields_:
-            setattr(self, name, [t._type_().value] * t._length_ if issubclass(t, ctypes.Array) else t().value)
+        for name, length, zero in _ZEROS:
+            setattr(self, name, [zero] * length if length else zero)
 
     def zero(self) -> None:
         """Every field zero, the lists in place (callers keep them)."""
-        for name, t in DsPicState._fields_:
-            if issubclass(t, ctypes.Array):
-                getattr(self, name)[:] = [t._type_().value] * t._length_
+        for name, length, zero in _ZEROS:
+            if length:
+                getattr(self, name)[:] = [zero] * length
             else:
-                setattr(self, name, t().value)
+                setattr(self, name, zero)
 
     def to_struct(self) -> DsPicState:
         c = DsPicState()
-        for name, t in DsPicState._fields_:
-            if issubclass(t, ctypes.Array):
+        for name, length, _ in _ZEROS:
+            if length:
                 getattr(c, name)[:] = getattr(self, name)
             else:
                 setattr(c, name, getattr(self, name))
         return c
+
+
+#: each DsPicState field: its name, its length (0 for a scalar) and its zero value
+_ZEROS = [(name, getattr(t, "_length_", 0), (t._type_ if issubclass(t, ctypes.Array) else t)().value)
+          for name, t in DsPicState._fields_]
 
 
 class _InState:
