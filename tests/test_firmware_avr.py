@@ -22,7 +22,7 @@ def _need(*tools: str) -> None:
     if missing:
         pytest.skip(f"{', '.join(missing)} not installed (Debian: gcc-avr, avr-libc, simavr; .ci/run installs them)")
     if shutil.which("make") is None:
-        pytest.skip("make not installed")
+        pytest.skip("make not installed (Debian: make; .ci/run installs it)")
 
 
 def _make(target: str, build: Path) -> str:
