@@ -144,13 +144,9 @@ class RerunSink:
         m = sim.model
         # body poses batched like rerun_loader_mjcf.MJCFRecorder does, but on every timeline
         self._body_paths = [self.mjcf.paths.body_path(m.body(b).name or f"body_{b}") for b in range(m.nbody)]
-        self._xpos: list[np.ndarray] = []
-        self._xquat: list[np.ndarray] = []
         # HIL: the shadow twin drawn as the robot's own MJCF under its own prefix, beside
         # the mirrored robot, so the two are compared in one view
         self._shadow_paths: list[str] = []
-        self._sxpos: list[np.ndarray] = []
-        self._sxquat: list[np.ndarray] = []
         if self._shadow and sim.shadow_data is not None:
             smjcf = rerun_loader_mjcf.MJCFLogger(sim.shadow_model, entity_path_prefix=p.shadow_robot)
             smjcf.log_model(recording=rec)
@@ -160,8 +156,10 @@ class RerunSink:
         self.decim = max(1, round(sim.control_rate_hz / self.display_rate_hz))
         self._data = sim.data
         self._rows_sent = 0
-        self._frame_rows: list[int] = []
-        self._frames_sent = 0
+        # display frames not yet sent, each (row, xpos, xquat, shadow xpos, shadow xquat)
+        # appended whole: a Ctrl-C between the appends to five lists once left them of
+        # different lengths for the closing flush (Rerun refused 14 rows against 15 poses)
+        self._frames: list[tuple] = []
         self._pending = sorted(sc.disturbances, key=lambda d: d.start_s)
         self._open_dist: list = []
         self._n_markers = 0
@@ -181,12 +179,9 @@ class RerunSink:
         if k % self.decim == 0:
             # xpos and xquat are from the start of the last physics step: 1 ms behind the
             # logged pose, 0.1 mm at the paper's speeds, and free (no extra mj_kinematics)
-            self._xpos.append(self._data.xpos.copy())
-            self._xquat.append(self._data.xquat.copy())
-            if self._shadow_paths:
-                self._sxpos.append(sim.shadow_data.xpos.copy())
-                self._sxquat.append(sim.shadow_data.xquat.copy())
-            self._frame_rows.append(k)
+            d, sd = self._data, sim.shadow_data if self._shadow_paths else None
+            self._frames.append((k, d.xpos.copy(), d.xquat.copy(), None if sd is None else sd.xpos.copy(),
+                                 None if sd is None else sd.xquat.copy()))
         if time.perf_counter() >= self._next_flush:
             self.flush(sim)
             self._next_flush = time.perf_counter() + self.flush_interval_s
@@ -216,23 +211,17 @@ class RerunSink:
         self._rows_sent = hi
 
     def _flush_frames(self, sim: RunRecord) -> None:
-        rows = np.asarray(self._frame_rows[self._frames_sent:], dtype=int)
-        if len(rows) == 0:
+        # the frames are taken before any is sent: a Ctrl-C during the sending loses them,
+        # where it used to leave rows without poses for the closing flush to trip on
+        frames, self._frames = self._frames, []
+        if not frames:
             return
         rec, p, log = self.rec, self.paths, sim.log
+        rows = np.array([f[0] for f in frames], dtype=int)
         index = self._index(log, rows)
-        xpos, xquat = np.array(self._xpos), np.array(self._xquat)
-        bodies = [(self._body_paths, xpos, xquat)]
+        bodies = [(self._body_paths, np.array([f[1] for f in frames]), np.array([f[2] for f in frames]))]
         if self._shadow_paths:
-            bodies.append((self._shadow_paths, np.array(self._sxpos), np.array(self._sxquat)))
-            self._sxpos.clear()
-            self._sxquat.clear()
-        # the frames are taken, poses and rows together, before any is sent: a Ctrl-C
-        # during the sending loses these frames, where it used to leave rows without
-        # poses for the closing flush to trip on (an IndexError instead of exit 130)
-        self._xpos.clear()
-        self._xquat.clear()
-        self._frames_sent = len(self._frame_rows)
+            bodies.append((self._shadow_paths, np.array([f[3] for f in frames]), np.array([f[4] for f in frames])))
         for paths, pos, quat in bodies:
             for b, path in enumerate(paths):
                 q = quat[:, b]
