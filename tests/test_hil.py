@@ -352,11 +352,18 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
     assert m["replay"]["truncated"] is True and m["duration_s"] == 2.0
     # cut at half way: the replay says how much run the file holds, and the speed over that
     half = tmp_path / "half.twinsession"
-    half.write_bytes(raw[: len(raw) // 2])
+    # inside a record near the half: a cut on a record boundary is a whole shorter session
+    # (the format has no end record), which one CI run in some dozens hit at len // 2
+    from hil.session import MAGIC, RECORD
+    pos = len(MAGIC)
+    while pos < len(raw) // 2:
+        pos += RECORD.size + RECORD.unpack_from(raw, pos)[2]
+    half.write_bytes(raw[: pos + RECORD.size // 2])
     assert main(["replay", str(half), "--json", "--out", str(tmp_path / "h")]) == 0
     m = json.loads(_last_json(capsys))
     held = np.genfromtxt(tmp_path / "h" / "timeseries.csv", delimiter=",", names=True)["t"][-1]
-    assert m["replay"]["truncated"] is True and 0.5 < m["duration_s"] == held < 1.7
+    # the CSV writes 9 significant digits (twin.outputs): 0.9500000000000001 s reads 0.95
+    assert m["replay"]["truncated"] is True and 0.5 < float(f"{m['duration_s']:.9g}") == held < 1.7
     assert m["real_time_factor"] == pytest.approx(held / m["wall_time_s"])
     for name, content in (("other.twinsession", b"TWIN-SESSION 9\n" + raw[15:]), ("junk.twinsession", b"hello"),
                           ("empty.twinsession", b"")):
