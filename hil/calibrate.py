@@ -22,7 +22,7 @@ from twin.model import load_robot
 from twin.scenario import Scenario
 
 from . import protocol as P
-from .replay import scenario_from_meta
+from .replay import check_our_protocol, first_info, parsed_frames, scenario_from_meta
 from .session import EVENT, RX, SessionError, read_session
 
 
@@ -33,31 +33,21 @@ def recording_from_session(path: Path) -> tuple[Recording, Scenario]:
         meta, records, truncated = read_session(path)
     except SessionError as e:
         raise CalibrationError(str(e)) from None
-    if meta.get("protocol_version") != P.PROTOCOL_VERSION or meta.get("layout_hash") != P.LAYOUT_HASH:
-        raise CalibrationError(f"{path} was recorded with protocol version {meta.get('protocol_version')} "
-                               f"(layout {meta.get('layout_hash')}); this twin reads version {P.PROTOCOL_VERSION}")
     try:
+        check_our_protocol(path, meta, what="twin calibrate")
         scenario = scenario_from_meta(meta)
+        frames = parsed_frames(records)
+        info = first_info(path, frames)
     except SessionError as e:
         raise CalibrationError(str(e)) from None
-    info = None
     started = False
     rows = []
-    for kind, _t, data in records:
-        if kind == EVENT and data.get("kind") == "control_start":
+    for kind, _t, item in frames:
+        if kind == EVENT and item.get("kind") == "control_start":
             started = True
-        if kind != RX:
-            continue
-        f = P.parse_body(data)
-        if f is None:
-            continue
-        if isinstance(f.message, P.Info) and info is None:
-            info = f.message
-        elif started and isinstance(f.message, P.Telemetry):
-            m = f.message
+        elif started and kind == RX and isinstance(item.message, P.Telemetry):
+            m = item.message
             rows.append((m.robot_time_us, m.counts_left, m.counts_right, m.duty_left, m.duty_right))
-    if info is None:
-        raise CalibrationError(f"{path} holds no INFO frame from the robot: the handshake never completed")
     if info.telemetry_rate_hz != info.firmware_rate_hz:
         raise CalibrationError(
             f"{path}: telemetry at {info.telemetry_rate_hz} Hz under a {info.firmware_rate_hz} Hz firmware sees one "

@@ -148,6 +148,7 @@ def register(sub) -> None:
     h.add_argument("--in-place", action="store_true", help="with --excite: spins only, the robot stays on the spot")
     h.add_argument("--passive", action="store_true", help="only listen and mirror (a robot driven by something else)")
     h.add_argument("--record", metavar="FILE", help="append every frame to this session file (for twin replay)")
+    h.add_argument("--force", action="store_true", help="with --record: replace an existing session file")
     h.add_argument("--reconnect", type=_positive("--reconnect"), metavar="S",
                    help="on a lost link, reopen the port for up to S seconds instead of exiting")
     h.add_argument("--telemetry-timeout-ms", type=_positive("--telemetry-timeout-ms"), default=250.0, metavar="MS",
@@ -220,13 +221,24 @@ def cmd_emulate(args: argparse.Namespace) -> int:
               "rx_frames": emu.decoder.stats.frames, "rx_seq_gaps": emu.rx_seq.gaps,
               "rx_seq_last": emu.rx_seq.last_in,
               "stale_commands": emu.counters.stale, "robot_time_s": emu.t}
-    if args.json:
+    _emulator_report(report, json_mode=args.json)
+    return _stopped_code(emu.stopped_by)
+
+
+def _emulator_report(report: dict, *, json_mode: bool) -> None:
+    """What an emulator sent and injected, at its exit: JSON on stdout, or one line on stderr."""
+    if json_mode:
         print(json.dumps(report), flush=True)
     else:
         short = {k: v for k, v in report.items() if not isinstance(v, list)}
         print("emulator: " + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
                                        for k, v in short.items()), file=sys.stderr)
-    return 0
+
+
+def _stopped_code(signum: int | None) -> int:
+    """An emulator's exit code: 0 at the end of its --duration, 130 after Ctrl-C, 143 after
+    SIGTERM (the shell's 128 + the signal), as every command of twin exits."""
+    return 0 if signum is None else 128 + int(signum)
 
 
 def _emulate_text(args: argparse.Namespace, scenario) -> int:
@@ -244,14 +256,15 @@ def _emulate_text(args: argparse.Namespace, scenario) -> int:
         emu = RabEmulator(scenario, opts, port_path=args.port)
     except ValueError as e:
         raise ScenarioError(str(e)) from None
+    except OSError as e:
+        raise ScenarioError(f"cannot open {args.port}: {e.strerror}") from None
     signal.signal(signal.SIGTERM, emu.stop)
     signal.signal(signal.SIGINT, emu.stop)
     print(emu.banner(), file=sys.stderr, flush=True)
     print(f"PORT {emu.port.path}", flush=True)
     stats = emu.run()
-    if args.json:
-        print(json.dumps({**stats, "robot_time_s": emu.t}), flush=True)
-    return 0
+    _emulator_report({**stats, "robot_time_s": emu.t}, json_mode=args.json)
+    return _stopped_code(emu.stopped_by)
 
 
 def _start_emulator(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
@@ -310,10 +323,6 @@ def cmd_hil(args: argparse.Namespace) -> int:
     raw, not_applied = runnable_raw(args.scenario, _overrides(args), duration=args.duration)
     scenario = from_dict(copy.deepcopy(raw))
     kind = _firmware_kind(args, scenario)
-    if args.record is not None:
-        rec = Path(args.record)
-        if rec.is_dir():
-            raise ScenarioError(f"--record: '{rec}' is a folder")
     if args.in_place and not args.excite:
         raise ScenarioError("--in-place goes with --excite")
     if kind == "ros_arduino_bridge":
@@ -326,8 +335,11 @@ def cmd_hil(args: argparse.Namespace) -> int:
         from twin.model import load_robot
 
         num = load_robot(scenario.model).numerics
-        ex = excitation(scenario.duration_s if args.duration else 30.0,
-                        wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"], in_place=args.in_place)
+        try:
+            ex = excitation(scenario.duration_s if args.duration else 30.0,
+                            wheel_speed_max_rad_s=num["wheel_speed_max_rad_s"], in_place=args.in_place)
+        except ValueError as e:  # the library names its argument, duration_s: the user typed --duration
+            raise ScenarioError(str(e).removeprefix("duration_s "), arg="duration_s") from None
         scenario = replace(scenario, duration_s=ex.duration_s)
         raw["duration_s"] = ex.duration_s
         setpoints = ex
@@ -341,7 +353,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         if port is None:
             emu, port = _start_emulator(args)
         opts = HostOptions(port=port, duration_s=scenario.duration_s, baudrate=args.baud, gains=args.gains,
-                           passive=args.passive, record=Path(args.record) if args.record else None,
+                           passive=args.passive, record=o.record,
                            reconnect_s=args.reconnect, telemetry_timeout_s=args.telemetry_timeout_ms / 1e3,
                            shadow=not args.no_shadow,
                            meta={"scenario": raw, "disturbances_not_applied": not_applied,
@@ -370,7 +382,14 @@ def cmd_hil(args: argparse.Namespace) -> int:
     counts = {k: v for k, v in link["event_counts"].items() if k not in ("control_start", "gap_start", "gap_end")}
     if counts:
         lines.insert(1, "events: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + " (listed in --json)")
-    finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines)
+    text = None
+    if setpoints is not None:
+        from twin.summary import excitation_summary
+
+        text = excitation_summary(result.log, host.core.rows, setpoints.segments)
+        if o.record is not None:
+            lines.append(f"calibrate the twin to it: twin calibrate {o.record}")
+    finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines, summary_text=text)
     return 0
 
 
@@ -413,8 +432,8 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario, not_applied: list) 
             emu, port = _start_emulator(args)
         opts = RabHostOptions(port=port, duration_s=scenario.duration_s, gains=gains,
                               baudrate=None if args.baud == DEFAULT_BAUD else args.baud,
-                              record=Path(args.record) if args.record else None, shadow=not args.no_shadow,
-                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0),
+                              record=o.record, shadow=not args.no_shadow,
+                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0), speed=args.speed,
                               meta={"scenario": raw, "disturbances_not_applied": not_applied})
         host = RabHost(scenario, opts, sinks=[o.sink] if o.sink else [])
     except BaseException:
@@ -467,20 +486,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from twin.calibrate import DEFAULT_PARAMS, calibrate, check_param_names, write_calibrated
+    from twin.errors import SinkError
+    from twin.outputs import OutDir, check_output_file
 
     from .calibrate import recording_from_session
 
     names = check_param_names([n.strip() for n in args.params.split(",") if n.strip()]) if args.params \
         else DEFAULT_PARAMS
-    out = Path(args.out) if args.out else None
-    if out is not None and (out.suffix != ".xml" or out.is_dir()):
-        raise ScenarioError(f"--out: the file name must end in .xml, got '{out}'")
+    created: list[Path] = []
+    out = check_output_file(args.out, arg="out", suffix=".xml", created=created) if args.out else None
     report = None
-    if args.report:
-        from twin.outputs import OutDir
-
-        report = OutDir.make(args.report)
     try:
+        if args.report:
+            report = OutDir.make(args.report)
         recs, models = [], set()
         for p in args.sessions:
             path = Path(p)
@@ -493,21 +511,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if model is None:
             raise ScenarioError("the sessions ran different models; say which to fit with --model")
         cal = calibrate(recs, model=model, params=names, fix_unidentifiable=not args.params)
-        written = write_calibrated(cal, out) if out is not None else []
+    except BaseException:
+        if report is not None:
+            report.discard()  # a failed fit leaves no empty --report folder behind
+        OutDir(Path("."), created).discard()
+        raise
+    # the fitted values are printed whether or not the files can be written: a late
+    # failure (a full disk, a folder removed during the fit) must not lose them
+    written, failed = [], None
+    try:
+        if out is not None:
+            written += write_calibrated(cal, out)
         if report is not None:
             from .calibrate import write_report
 
             written += write_report(cal, recs, model, report.path)
-    except BaseException:
-        if report is not None:
-            report.discard()  # a failed fit leaves no empty --report folder behind
-        raise
+    except OSError as e:
+        failed = e
     if args.json:
         print(json.dumps({**cal.as_dict(), "written": [str(w) for w in written]}, indent=2))
     else:
         print(cal.summary())
         if written:
             print("  wrote " + ", ".join(str(w) for w in written))
+    if failed is not None:
+        raise SinkError(f"cannot write the calibration's files ({failed.strerror or failed}); the fitted values "
+                        "are printed above", arg="out" if out is not None else "report")
     return 0
 
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import math
 import os
 import select
@@ -90,6 +91,15 @@ class RawPort:
     @staticmethod
     def _open(path: str) -> int:
         fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            # the lock pyserial's exclusive=True takes, and twin hil holds: a port another
+            # program has open that way is refused, not read from under it
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise OSError(errno.EBUSY, "another program holds it exclusively (a running twin hil?)") from None
+        except OSError:  # a file that takes no lock (some FIFOs, sockets): nothing to honour
+            pass
         with contextlib.suppress(OSError):  # not a terminal (a FIFO, a socket): raw already
             tty.setraw(fd)
         return fd
@@ -209,6 +219,7 @@ class Emulator:
         self.armed_at_s: float | None = None
         self._was_armed = False
         self._stop = False
+        self.stopped_by: int | None = None
         self.t = 0.0
         self.port_gone_at: float | None = None
         #: the robot's clock is the run's plus this (a reboot or a clock jump moves it)
@@ -220,8 +231,11 @@ class Emulator:
 
     # the loop --------------------------------------------------------------------------
 
-    def stop(self, *_args) -> None:
+    def stop(self, signum: int | None = None, _frame=None) -> None:
+        """Stop at the next loop turn; `signum` (a signal handler's) is kept for the exit
+        code: 130 after Ctrl-C, 143 after SIGTERM, as every command of twin has."""
         self._stop = True
+        self.stopped_by = signum
 
     @property
     def injected(self) -> Injected:

@@ -65,12 +65,17 @@ class RabHostOptions:
     record: Path | None = None
     shadow: bool = True
     timeout_s: float = 1.0  # diffdrive_arduino's
+    #: robot seconds per host second: 1 for a board; an emulator run at --speed N keeps its
+    #: robot time N times the wall clock, and the board has no clock to say so
+    speed: float = 1.0
     boot_timeout_s: float = 5.0
     meta: dict[str, Any] = field(default_factory=dict)
 
 
 class RabHost:
     def __init__(self, scenario: Scenario, options: RabHostOptions, *, sinks=()) -> None:
+        if not (options.speed > 0 and options.speed < float("inf")):
+            raise HilInputError(f"speed must be > 0, got {options.speed:g}")
         self.scenario = as_rab(scenario)
         self.opt = options
         self.sinks = list(sinks)
@@ -92,7 +97,7 @@ class RabHost:
         opt = self.opt
         if opt.record is not None:
             meta = {"format": 1, "dialect": DIALECT, "started_wall": self._wall0, "duration_s": opt.duration_s,
-                    "shadow": opt.shadow, "link": self.link.as_meta(), **opt.meta}
+                    "speed": opt.speed, "shadow": opt.shadow, "link": self.link.as_meta(), **opt.meta}
             self.session = SessionWriter(opt.record, meta=meta, t0=self._perf0)
         self.core = core = HostCore(self.scenario, self.link, duration_s=opt.duration_s, wall_t0=self._wall0,
                                     start_on_armed=False, shadow=opt.shadow)
@@ -115,7 +120,8 @@ class RabHost:
             self._shutdown()
 
     def _loop(self, core: HostCore, to_ticks: SpeedToTicks) -> None:
-        period = 1.0 / core.control_rate_hz
+        speed = self.opt.speed
+        period = 1.0 / core.control_rate_hz / speed  # on the host's clock
         if self.session is not None:
             self.session.event(time.perf_counter(), {"kind": "control_start", "text": "the host loop takes over"})
         start = time.perf_counter()
@@ -123,8 +129,9 @@ class RabHost:
         while True:
             left, right = self.client.read_encoders()
             # the sample's time is the request's, the very float the session records (its
-            # times count from the same origin), so replay feeds the core the same number
-            t = self.client.last_send_t - self._perf0
+            # times count from the same origin), so replay feeds the core the same number;
+            # in robot time, which an emulator at --speed N runs N times faster
+            t = (self.client.last_send_t - self._perf0) * speed
             out = core.on_sample(RobotSample(t, left, right), host_time_s=t)
             if out is HostCore.FINISHED:
                 return

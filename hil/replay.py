@@ -36,29 +36,49 @@ def scenario_from_meta(meta: dict) -> Scenario:
         raise SessionError(f"the session's scenario is not valid here: {e}") from None
 
 
+def parsed_frames(records) -> list[tuple[int, float, object]]:
+    """The session's records with each RX and TX body parsed into a Frame (bodies that do
+    not parse left out) and events kept as they are."""
+    frames = []
+    for kind, t, data in records:
+        if kind in (RX, TX):
+            f = P.parse_body(data)
+            if f is not None:
+                frames.append((kind, t, f))
+        elif kind == EVENT:
+            frames.append((kind, t, data))
+    return frames
+
+
+def check_our_protocol(path: Path, meta: dict, *, what: str) -> None:
+    """SessionError unless the session was recorded in this host's protocol and layout;
+    `what` names the command for a ROSArduinoBridge session it cannot read."""
+    if meta.get("dialect") == "ros_arduino_bridge":
+        raise SessionError(f"{path} is a ROSArduinoBridge session: {what} needs a session of this project's "
+                           "protocol (ROSArduinoBridge reports counts, not the duty the robot applied)")
+    if meta.get("protocol_version") != P.PROTOCOL_VERSION or meta.get("layout_hash") != P.LAYOUT_HASH:
+        raise SessionError(f"{path} was recorded with protocol version {meta.get('protocol_version')} "
+                           f"(layout {meta.get('layout_hash')}); this twin reads version {P.PROTOCOL_VERSION}")
+
+
+def first_info(path: Path, frames) -> P.Info:
+    """The robot's first INFO among (kind, t, Frame) items, or SessionError: the session
+    holds no handshake."""
+    for kind, _t, f in frames:
+        if kind == RX and isinstance(f.message, P.Info):
+            return f.message
+    raise SessionError(f"{path} holds no INFO frame from the robot: the handshake never completed")
+
+
 def replay(path: Path, *, sinks=()) -> tuple[HostCore, object, bool]:
     """(core, result, truncated). Raises SessionError for a file that is not a usable session."""
     meta, records, truncated = read_session(path)
     if meta.get("dialect") == "ros_arduino_bridge":
         return _replay_text(path, meta, records, truncated, sinks)
-    if meta.get("protocol_version") != P.PROTOCOL_VERSION or meta.get("layout_hash") != P.LAYOUT_HASH:
-        raise SessionError(f"{path} was recorded with protocol version {meta.get('protocol_version')} "
-                           f"(layout {meta.get('layout_hash')}); this twin reads version {P.PROTOCOL_VERSION}")
+    check_our_protocol(path, meta, what="twin replay")
     scenario = scenario_from_meta(meta)
-    frames = []
-    info = None
-    for kind, t, data in records:
-        if kind in (RX, TX):
-            f = P.parse_body(data)
-            if f is None:
-                continue
-            if kind == RX and info is None and isinstance(f.message, P.Info):
-                info = f.message
-            frames.append((kind, t, f))
-        elif kind == EVENT:
-            frames.append((kind, t, data))
-    if info is None:
-        raise SessionError(f"{path} holds no INFO frame from the robot: the handshake never completed")
+    frames = parsed_frames(records)
+    info = first_info(path, frames)
     setpoints = None
     if meta.get("excite"):  # the characterisation routine it drove, rebuilt from its header
         from twin.excite import excitation
@@ -116,6 +136,7 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) 
     for s in sinks:
         s.on_start(core.record)
     in_control, pending, last_t = False, None, 0.0
+    speed = float(meta.get("speed", 1.0))  # robot seconds per host second, as the live host took them
     for kind, t, data in records:
         last_t = t
         if kind == EVENT:
@@ -138,7 +159,8 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks) 
             left, right = (int(x) for x in reply.split(" "))
         except ValueError:
             raise SessionError(f"{path}: a reply to 'e' that does not parse: {reply!r}") from None
-        out = core.on_sample(RobotSample(t_req, left, right), host_time_s=t_req)
+        t_robot = t_req * speed
+        out = core.on_sample(RobotSample(t_robot, left, right), host_time_s=t_robot)
         if out is HostCore.FINISHED:
             break
         if out is not None:

@@ -69,6 +69,7 @@ from .errors import ModelError, TwinError
 from .firmwares import model_config
 from .firmwares.dspic import DsPicFirmware
 from .model import load_robot, locate
+from .outputs import atomic_write
 from .plant import Plant
 
 _SYSID_HINT = "calibration needs MuJoCo's sysid toolbox: pip install 'mujoco[sysid]' (or this project's sysid extra)"
@@ -729,12 +730,13 @@ def write_model(values: dict[str, float], out: str | Path, *, model: str | Path 
         for n in motor:
             if n in notes:
                 _comment(parents[el], el, notes[n])
-    robot_out.write_text((f"<!--\n{header}\n-->\n" if header else "") + head
-                         + ET.tostring(root, encoding="unicode") + "\n")
+    robot_text = (f"<!--\n{header}\n-->\n" if header else "") + head + ET.tostring(root, encoding="unicode") + "\n"
+    atomic_write(robot_out, lambda f: f.write(robot_text))
     written = [robot_out]
     if include is not None:
         scene_text = scene.read_text().replace(include, f'<include file="{robot_out.name}"/>')
-        out.write_text((f"<!-- {header.strip().splitlines()[0].strip()} -->\n" if header else "") + scene_text)
+        scene_text = (f"<!-- {header.strip().splitlines()[0].strip()} -->\n" if header else "") + scene_text
+        atomic_write(out, lambda f: f.write(scene_text))
         written.insert(0, out)
     return written
 

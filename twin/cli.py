@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError, TwinError
@@ -136,6 +136,9 @@ class RunOutputs:
     out_dir: Any = None  # a twin.outputs.OutDir
     plot: Any = None
     sink: Any = None
+    record: Any = None  # the session file of a HIL run (--record), checked
+    #: folders made for an output file (twin.outputs.check_output_file), removed if left empty
+    created: list = field(default_factory=list)
 
     @property
     def out(self):
@@ -161,6 +164,7 @@ class RunOutputs:
         finally:
             if self.out_dir is not None:
                 self.out_dir.discard()
+            _discard(self.created)
 
 
 def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs:
@@ -173,10 +177,16 @@ def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs
     o = RunOutputs()
     o.out_dir = OutDir.make(args.out) if args.out else None
     try:
+        if getattr(args, "record", None):
+            from .outputs import check_output_file
+
+            # a session of a real robot may be unrepeatable: never replaced silently
+            o.record = check_output_file(args.record, arg="record", overwrite=getattr(args, "force", False),
+                                         created=o.created)
         if args.plot:
             from .plot import check_png_path
 
-            o.plot = check_png_path(args.plot)
+            o.plot = check_png_path(args.plot, o.created)
         targets = _rerun_targets(args)
         if targets is not None:
             from .rerun_log import RerunSink
@@ -196,8 +206,9 @@ def _print_written(written: Sequence[Any], *, json_mode: bool) -> None:
 
 
 def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, scenario,
-                   extra_lines: Sequence[str] = ()) -> None:
-    """Write the run's files, print its summary or JSON, and serve if asked."""
+                   extra_lines: Sequence[str] = (), *, summary_text: str | None = None) -> None:
+    """Write the run's files, print its summary (`summary_text`, or the tracking summary)
+    or JSON, and serve if asked."""
     from .outputs import metrics_json, write_outputs
 
     written = []
@@ -213,10 +224,12 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
         written.append(save_summary_png(log, n, result.metrics, scenario, o.plot))
     if o.sink is not None and o.sink.rrd_path is not None:
         written.append(o.sink.rrd_path)
+    if o.record is not None and o.record.exists():
+        written.append(o.record)
     if args.json:
         print(metrics_json(result.metrics))
     else:
-        print(summary(result.metrics))
+        print(summary(result.metrics) if summary_text is None else summary_text)
         for line in extra_lines:
             print(f"  {line}")
     _print_written(written, json_mode=args.json)
@@ -262,13 +275,17 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from .many import tune, tuned_toml
 
     names = tuple(n.strip() for n in args.params.split(",") if n.strip())
+    save = None
+    created: list = []
     if args.save:
-        from pathlib import Path
+        from .outputs import check_output_file
 
-        save = Path(args.save)
-        if save.suffix != ".toml" or save.is_dir():
-            raise ScenarioError(f"--save: the file name must end in .toml, got '{save}'")
-    runner, not_applied = _runner(args)
+        save = check_output_file(args.save, arg="save", suffix=".toml", created=created)
+    try:
+        runner, not_applied = _runner(args)
+    except BaseException:
+        _discard(created)
+        raise
     try:
         def progress(gen: int, used: int, best: float) -> None:
             if not args.json:
@@ -276,19 +293,21 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
         result = tune(runner, names=names, budget=args.budget, objective=args.objective, seed=args.seed,
                       popsize=args.popsize, progress=progress)
+    except BaseException:
+        _discard(created)
+        raise
     finally:
         runner.close()
-    if args.save:
-        from .outputs import atomic_write
-
-        include = args.scenario if not args.scenario.endswith(".toml") else str(Path(args.scenario).resolve())
-        text = tuned_toml(result, include=include, command="twin " + " ".join(sys.argv[1:]))
-        atomic_write(save, lambda f: f.write(text))
+    # the gains are printed whether or not the file can be written: a late write failure
+    # (a full disk, a folder removed during the run) must not lose the result
+    failed = _write_late(save, lambda: tuned_toml(result, include=_include_path(args.scenario),
+                                                  command="twin " + " ".join(sys.argv[1:])))
     result["disturbances_not_applied"] = not_applied
-    written = [save] if args.save else []
+    written = [save] if save is not None and failed is None else []
     if args.json:
         print(json.dumps(result, indent=2))
         _print_written(written, json_mode=True)
+        _raise_late(failed, "save", save)
         return 0
     b, base = result["best"], result["baseline"]
     duration = runner.scenario.duration_s
@@ -308,7 +327,43 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(f"  {line}")
     print(f"  {result['evaluations']} evaluations in {result['generations']} generations")
     _print_written(written, json_mode=False)
+    _raise_late(failed, "save", save)
     return 0
+
+
+def _include_path(scenario: str) -> str:
+    from pathlib import Path
+
+    return scenario if not scenario.endswith(".toml") else str(Path(scenario).resolve())
+
+
+def _discard(created: list) -> None:
+    """Remove the folders an output check made for a run that then failed, if empty."""
+    if created:
+        from .outputs import OutDir
+
+        OutDir(created[-1], created).discard()
+
+
+def _write_late(path, text: Callable[[], str]) -> OSError | None:
+    """Write a finished result's file; the error, if the write failed, for `_raise_late`
+    after the result itself is printed."""
+    if path is None:
+        return None
+    from .outputs import atomic_write
+
+    try:
+        atomic_write(path, lambda f: f.write(text()))
+    except OSError as e:
+        return e
+    return None
+
+
+def _raise_late(failed: OSError | None, arg: str, path) -> None:
+    if failed is not None:
+        from .errors import SinkError
+
+        raise SinkError(f"cannot write '{path}' ({failed.strerror or failed}); the result is printed above", arg=arg)
 
 
 def _tuned_value(row: dict[str, Any], name: str):

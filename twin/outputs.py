@@ -91,9 +91,10 @@ class OutDir:
         except OSError as e:
             raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
         made = cls(path, missing[::-1])
-        if not os.access(path, os.W_OK):
+        reason = _unwritable(path)
+        if reason is not None:
             made.discard()
-            raise SinkError(f"output folder {path} is not writable")
+            raise SinkError(f"output folder {path} is not writable ({reason})")
         return made
 
     def subdir(self, name: str) -> Path:
@@ -112,6 +113,55 @@ class OutDir:
             except OSError:  # not empty (or gone): it and its parents are not ours to remove
                 continue
         self.created.clear()
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why a file cannot be created in `folder`, or None. A real file is made and removed:
+    os.access answers for the permission bits alone, and for root it says yes to /proc,
+    to a read-only mount's folders and to a full disk's."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".twin-probe.", dir=folder)
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    os.close(fd)
+    os.unlink(tmp)
+    return None
+
+
+def check_output_file(path: str | Path, *, arg: str, suffix: str | None = None, overwrite: bool = True,
+                      created: list[Path] | None = None) -> Path:
+    """The one rule for every output file a command writes (--rrd, --plot, --record, --save,
+    --out FILE): before any work, the name is checked, its folder is created if missing and a
+    file is made and removed in it, so a path that cannot be written is refused now, in one
+    line naming the flag, rather than after the run. `overwrite=False` refuses an existing
+    file (a recorded session may be unrepeatable). The folders this call created are appended
+    to `created`, for the caller to remove if the run fails (`OutDir.discard`)."""
+    path = Path(path)
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise SinkError(f"the file name must end in {suffix}, got '{path}'", arg=arg)
+    if path.is_dir():
+        raise SinkError(f"'{path}' is a folder", arg=arg)
+    if not overwrite and path.exists():
+        raise SinkError(f"'{path}' exists and is not replaced; give another name, or --force to replace it",
+                        arg=arg)
+    parent = path.parent
+    missing = []
+    p = parent
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SinkError(f"cannot create the folder '{parent}': {e.strerror or e}", arg=arg) from None
+    made = missing[::-1]
+    reason = _unwritable(parent)
+    if reason is not None:
+        OutDir(parent, made).discard()
+        raise SinkError(f"cannot create a file in '{parent}' for '{path.name}' ({reason})", arg=arg)
+    if created is not None:
+        created.extend(made)
+    return path
 
 
 def prepare_out_dir(out: str | Path) -> Path:

@@ -12,32 +12,23 @@ a temporary name and renamed when whole.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import SinkError, require
-from .outputs import atomic_write
+from .errors import require
+from .outputs import atomic_write, check_output_file
 
 #: figure size in inches and resolution: 1500 x 1000 pixels
 FIG_SIZE_IN = (15.0, 10.0)
 DPI = 100
 
 
-def check_png_path(path: Path) -> Path:
-    require("matplotlib", "plot", "the summary figure")
+def check_png_path(path: Path, created: list[Path] | None = None) -> Path:
     """Fail before a run, not after it, on a path the figure cannot be written to."""
-    path = Path(path)
-    if path.suffix.lower() != ".png":
-        raise SinkError(f"the file name must end in .png, got '{path}'", arg="plot")
-    if path.is_dir():
-        raise SinkError(f"'{path}' is a folder", arg="plot")
-    parent = path.parent if str(path.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise SinkError(f"the folder '{parent}' is not writable", arg="plot")
-    return path
+    require("matplotlib", "plot", "the summary figure")
+    return check_output_file(path, arg="plot", suffix=".png", created=created)
 
 
 def save_summary_png(log: dict[str, np.ndarray], rows: int, metrics: dict[str, Any], scenario, path: Path) -> Path:

@@ -25,6 +25,7 @@ from urllib.parse import urlsplit
 import rerun as rr
 
 from .errors import SinkError
+from .outputs import check_output_file
 from .rerun_layout import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
 
 
@@ -173,17 +174,7 @@ def _open(tg: RerunTargets, opened: Opened) -> list[Any]:
     sinks: list[Any] = []
     urls: list[str] = []
     if tg.rrd is not None:
-        path = Path(tg.rrd)
-        if path.suffix != ".rrd":
-            raise SinkError(f"the file name must end in .rrd, got '{path}'", arg="rrd")
-        if path.is_dir():
-            raise SinkError(f"'{path}' is a folder", arg="rrd")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise SinkError(f"cannot create the folder '{path.parent}': {e.strerror}", arg="rrd") from None
-        if not os.access(path.parent, os.W_OK):
-            raise SinkError(f"the folder '{path.parent}' is not writable", arg="rrd")
+        path = check_output_file(tg.rrd, arg="rrd", suffix=".rrd")
         opened.rrd_path = path
         opened.partial = path.with_name(path.stem + ".partial.rrd")
         sinks.append(rr.FileSink(str(opened.partial)))

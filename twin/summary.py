@@ -131,6 +131,30 @@ def columns(rows: Sequence[Sequence[str]], *, left: int = 1) -> str:
                      for r in rows)
 
 
+def excitation_summary(log: dict[str, np.ndarray], rows: int, segments: Sequence[tuple[str, float, float]]) -> str:
+    """What a characterisation run (`twin hil --excite`) measured, per wheel: the setpoints
+    it reached, how closely the wheel PIDs followed them and how much of the supply it
+    used. The tracking figures of a trajectory run mean nothing here: no path was asked."""
+    t = log["t"][:rows]
+    out = [f"  excitation: {t[-1] - t[0] if rows else 0.0:.1f} s of {len(segments)} segments "
+           f"({', '.join(dict.fromkeys(name for name, _, _ in segments))})"]
+    table = [("", "left", "right")]
+    wheels = (("L", "left"), ("R", "right"))
+    cmd = {w: log[f"w{w}_cmd"][:rows] for w, _ in wheels}
+    meas = {w: log[f"w{w}_meas"][:rows] for w, _ in wheels}
+    duty = {w: log[f"duty_{w}"][:rows] for w, _ in wheels}
+
+    def each(f: Callable[[str], float], unit: str) -> tuple[str, str]:
+        return tuple(fmt(float(f(w)), unit) for w, _ in wheels)
+
+    table.append(("wheel speed asked, largest", *each(lambda w: np.nanmax(np.abs(cmd[w])), " rad/s")))
+    table.append(("wheel speed measured, largest", *each(lambda w: np.nanmax(np.abs(meas[w])), " rad/s")))
+    table.append(("speed error, RMS", *each(lambda w: np.sqrt(np.nanmean((cmd[w] - meas[w]) ** 2)), " rad/s")))
+    table.append(("duty, largest", *each(lambda w: np.nanmax(np.abs(duty[w])), "")))
+    table.append(("at full duty", *(percent(float(np.mean(np.abs(duty[w]) >= 1.0))) for w, _ in wheels)))
+    return "\n".join([*out, columns(table)])
+
+
 # -- the paper's claims ---------------------------------------------------------------------
 
 _OPS: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, "<": operator.lt, ">": operator.gt,
