@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
+import serial
 
 from twin.config import resolve
 from twin.errors import TwinError
@@ -53,6 +54,7 @@ from twin.step import ControlParams, ControlState, Observation, control_step, co
 from . import protocol as P
 from .link import Link, LinkError
 from .session import SessionWriter
+from .sniff import BAUDS, PROBE_TEXT, dialect_hint, looks_like
 
 
 class HilExtra(NamedTuple):
@@ -579,7 +581,7 @@ class Host:
             if isinstance(item[1].message, kinds):
                 return item
 
-    def _handshake(self) -> P.Info:
+    def _handshake(self, *, sniff: bool = True) -> P.Info:
         for _ in range(3):
             self.link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
             got = self._await((P.Info,), self.opt.handshake_timeout_s / 3)
@@ -598,7 +600,40 @@ class Host:
             raise HilInputError(f"the robot speaks protocol version {seen}; this host speaks "
                                 f"version {P.PROTOCOL_VERSION}")
         why = f" ({self.link.error})" if self.link.error else ""
-        raise LinkFailure(f"no answer to HELLO from {self.opt.port} within {self.opt.handshake_timeout_s:g} s{why}")
+        silent = f"no answer to HELLO from {self.opt.port} within {self.opt.handshake_timeout_s:g} s{why}"
+        if not sniff or self.opt.passive or not self.link.alive:
+            raise LinkFailure(silent)
+        hint, tried = self._sniff()
+        if hint is not None:
+            raise HilInputError(hint)
+        raise LinkFailure(f"{silent}, nor to either dialect's probe at {', '.join(map(str, tried))} baud: check the "
+                          "port, the cable and the robot's power")
+
+    def _sniff(self, wait_s: float = 0.3) -> tuple[str | None, list[int]]:
+        """Before the host gives up on a silent robot: is it the other dialect, or ours at
+        another baud? (hil.sniff). The hint, or None and the bauds tried."""
+        link, port = self.link, self.link.port
+        first = port.baudrate
+        tried = []
+        for baud in (first, *(b for b in BAUDS if b != first)):
+            try:
+                port.baudrate = baud
+            except (ValueError, OSError, serial.SerialException):
+                continue
+            tried.append(baud)
+            link.head = bytearray()
+            try:
+                link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+                if self._await((P.Info,), wait_s) is not None:
+                    return (f"{self.opt.port} answers at {baud} baud, not {first}: give --baud {baud}"), tried
+                link.write_raw(PROBE_TEXT)
+            except LinkError:
+                break
+            time.sleep(wait_s)
+            heard = link.head
+            if heard is not None and looks_like(heard) == "ros_arduino_bridge":
+                return dialect_hint("ros_arduino_bridge", self.opt.port, baud=None if baud == first else baud), tried
+        return None, tried
 
     def _set_gains(self, kp: float, ki: float, kd: float) -> P.GainsAck:
         seq = self.link.send(P.SetGains(kp=kp, ki=ki, kd=kd))
@@ -761,7 +796,7 @@ class Host:
             except HilInputError:
                 continue
             try:
-                self._handshake()
+                self._handshake(sniff=False)
             except (LinkFailure, LinkError, HilInputError):
                 self._old_stats.append(self.link.stats())
                 self.link.close()

@@ -38,6 +38,7 @@ import serial
 from .protocol import Decoder, Frame, Message, SeqCounter, encode, frame_body
 
 DEFAULT_BAUD = 921600
+HEAD_BYTES = 512
 
 
 class LinkError(Exception):
@@ -80,6 +81,9 @@ class Link:
         self.frames_sent = 0
         self.rtt_s: collections.deque[float] = collections.deque(maxlen=10_000)
         self.error: str | None = None  # why the reader stopped, if the port went away
+        #: the bytes heard before the first whole frame (at most HEAD_BYTES), for the host to
+        #: tell another dialect from silence when the handshake fails (hil.sniff); None after
+        self.head: bytearray | None = bytearray()
         self._closing = False
         self._write_lock = threading.Lock()
         self._reader = threading.Thread(target=self._read_loop, name=f"link-reader {url}", daemon=True)
@@ -124,6 +128,15 @@ class Link:
         self.frames_sent += 1
         return seq
 
+    def write_raw(self, data: bytes) -> None:
+        """Bytes as they are, outside the framing: the other dialect's probe (hil.sniff)."""
+        with self._write_lock:
+            try:
+                self.port.write(data)
+            except (serial.SerialException, OSError) as e:
+                self.error = self.error or f"write failed: {_reason(e)}"
+                raise LinkError(f"serial port {self.url}: {self.error}") from None
+
     # receiving ---------------------------------------------------------------------
 
     def _read_loop(self) -> None:
@@ -141,7 +154,11 @@ class Link:
             t = time.perf_counter()
             frames = dec.feed(data)
             if not frames:
+                head = self.head
+                if head is not None and len(head) < HEAD_BYTES:
+                    head += data[: HEAD_BYTES - len(head)]
                 continue
+            self.head = None
             with self._cond:
                 # recorded and queued under one lock: `mark` cuts both streams at one point
                 for f in frames:

@@ -55,6 +55,7 @@ from twin.scenario import Scenario
 
 from .emulator import PortGone, RawPort
 from .host import HilInputError, LinkFailure
+from .sniff import dialect_hint, looks_like, probe_frame
 
 # the emulator ----------------------------------------------------------------------------
 
@@ -113,13 +114,17 @@ class RabEmulator:
         self._tx_due = 0.0  # when the first byte of _tx has left
         self.t = 0.0
         self._stop = False
+        self.stopped_by: int | None = None
         self.stats = {"bytes_in": 0, "bytes_out": 0, "commands": 0, "invalid": 0, "reboots": 0}
         self._was_moving = False
         self._overflows = 0
         self._undefined = 0
 
-    def stop(self, *_args) -> None:
+    def stop(self, signum: int | None = None, _frame=None) -> None:
+        """Stop at the next loop turn; `signum` (a signal handler's) is kept for the exit
+        code: 130 after Ctrl-C, 143 after SIGTERM, as every command of twin has."""
         self._stop = True
+        self.stopped_by = signum
 
     def banner(self) -> str:
         c = self.config
@@ -343,10 +348,25 @@ class RabClient:
                 heard = reply
             if time.monotonic() >= deadline:
                 break
+        if self._sniff_ours():
+            raise HilInputError(dialect_hint("dspic", self.url))
         if heard is None:
             raise ReplyTimeout(f"no answer from {self.url} to 'b' within {timeout_s:g} s: no board, the wrong "
                                f"port, the wrong baud, or still in its bootloader")
         raise BadReply(f"{self.url} answers 'b' with {heard!r}: not ROSArduinoBridge (or the wrong baud)")
+
+    def _sniff_ours(self, wait_s: float = 0.5) -> bool:
+        """Whether this project's protocol answers a HELLO here (hil.sniff): a robot of the
+        other dialect, silent to text lines."""
+        p = self.port
+        try:
+            p.reset_input_buffer()
+            p.write(probe_frame())
+            p.timeout = wait_s
+            heard = p.read(4096)
+        except (serial.SerialException, OSError):
+            return False
+        return looks_like(heard) == "dspic"
 
     def connect(self, *, timeout_s: float = 5.0) -> int:
         """wait_for_board, then `e` to tell a USE_BASE build from one without."""
