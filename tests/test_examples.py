@@ -108,7 +108,7 @@ def check_tuned_gains(tmp_path, capsys):
     m, _ = run(tmp_path, "tuned_gains")
     assert (m["gains"]["K1"], m["gains"]["K2"]) == (1.86, 5.36)
     assert m["duration_s"] == 150.0 and m["trajectory"] == "hypotrochoid"
-    # the README's figures for these gains: on the path within 5 cm from 1.8 s (the paper's gains: 51.7 s)
+    # docs/tuning.md's figures for these gains: on the path within 5 cm from 1.8 s (the paper's gains: 51.7 s)
     assert m["converged_at_s"]["0.05"] < 5.0
     assert m["max_wheel_speed_rad_s"] < 9.9
 
@@ -161,14 +161,14 @@ def test_example(name, tmp_path, capsys):
     CHECKS[name](tmp_path, capsys)
 
 
-def test_the_readmes_snippet_reads_a_runs_csv_and_recording_back(tmp_path, monkeypatch, capsys):
-    text = (EXAMPLES.parent / "README.md").read_text()
+def test_the_docs_snippet_reads_a_runs_csv_and_recording_back(tmp_path, monkeypatch, capsys):
+    text = (EXAMPLES.parent / "docs" / "outputs.md").read_text()
     (snippet,) = [b for b in text.split("```python\n")[1:] if "RrdReader" in b.split("```")[0]]
     snippet = snippet.split("```")[0]
-    monkeypatch.chdir(tmp_path)  # the snippet's paths are relative, as the README's commands
+    monkeypatch.chdir(tmp_path)  # the snippet's paths are relative, as the docs' commands
     assert main(["sim", "lissajous", "--duration", "2", "--out", "runs/l", "--rrd", "runs/lissajous.rrd"]) == 0
     scope: dict = {}
-    exec(compile(snippet, "README.md", "exec"), scope)
+    exec(compile(snippet, "docs/outputs.md", "exec"), scope)
     ts, x2 = scope["ts"], scope["x2"]
     assert len(ts) == len(x2) == 201
     np.testing.assert_allclose([t for t, _ in x2], ts["t"], atol=1e-9)

@@ -62,16 +62,16 @@ def test_every_documented_entity_path_is_in_the_recording(recorded):
     # the robot's geometry comes from the compiled MJCF, one entity per visual geom
     for geom in ("chassis/chassis_visual", "left_wheel/left_wheel_visual", "right_wheel/right_wheel_visual"):
         assert f"/world/robot/visual_geometries/{geom}" in ents, geom
-    # the README's table: a row per group path naming its leaves
-    rows = [ln for ln in (ROOT / "README.md").read_text().splitlines() if ln.startswith("| `")]
+    # docs/rerun.md's table: a row per group path naming its leaves
+    rows = [ln for ln in (ROOT / "docs" / "rerun.md").read_text().splitlines() if ln.startswith("| `")]
     for name, path in entity_paths().items():
         if not name.startswith("series:"):
-            assert any(f"`{path}`" in r for r in rows), f"{path} is not in the README's table"
+            assert any(f"`{path}`" in r for r in rows), f"{path} is not in docs/rerun.md's table"
     for group, leaf, *_ in (*SERIES, HOLD_SERIES, *SHADOW_SERIES, *HIL_POSE_SERIES):
         base = series_path(group, "")
         row = next((r for r in rows if r.startswith(f"| `{base}`") or f", `{base}`" in r), None)
-        assert row is not None, f"{base} has no row in the README's table"
-        assert not leaf or f"`{leaf}`" in row, f"{base}/{leaf} is not in its README row"
+        assert row is not None, f"{base} has no row in docs/rerun.md's table"
+        assert not leaf or f"`{leaf}`" in row, f"{base}/{leaf} is not in its docs/rerun.md row"
 
 
 def test_time_series_have_a_row_per_control_period_and_poses_the_display_rate(recorded):
