@@ -80,6 +80,11 @@ HIL_EXTRA = HilExtra._fields
 HIL_COLUMNS = COLUMNS + HIL_EXTRA
 
 
+#: how long a sink may work after each step of a HIL loop: within a 1 kHz telemetry
+#: period beside the step itself
+SINK_STEP_BUDGET_S = 2e-4
+
+
 class HilInputError(TwinError):
     """A bad port, a busy port, a robot that speaks another protocol: exit 2."""
 
@@ -510,6 +515,11 @@ class Host:
         self.scenario = scenario
         self.opt = options
         self.sinks = list(sinks)
+        for s in self.sinks:
+            # a sink that can spread its work (the Rerun sink) runs at most this much of it
+            # after each COMMAND is out, where one whole flush held the next frame 10-20 ms
+            if hasattr(s, "step_budget_s"):
+                s.step_budget_s = SINK_STEP_BUDGET_S
         self.on_event = on_event
         self.setpoints = setpoints
         self.events: list[dict[str, Any]] = []

@@ -25,6 +25,9 @@ How it behaves:
 - A `.rrd` file is written under `<stem>.partial.rrd` and renamed to its name when the
   run ends normally; an interrupted or failed run leaves the partial name, never a
   file that looks complete.
+- A flush runs whole where it falls (`twin sim`), or, with `step_budget_s` set (the HIL
+  host sets it), a piece at a time after each step, within that budget: a HIL loop's
+  next frame then never waits behind a whole flush.
 - Not thread-safe: one sink, one run, one thread.
 """
 
@@ -72,6 +75,11 @@ if TYPE_CHECKING:
 
 
 
+#: rows of truth-derived columns a piece of a spread-out flush fills (a fraction of a
+#: millisecond of work)
+PIECE_ROWS = 32
+
+
 # -- the sink --------------------------------------------------------------------------
 
 
@@ -89,6 +97,10 @@ class RerunSink:
         self.paths = paths
         self.display_rate_hz = display_rate_hz
         self.flush_interval_s = flush_interval_s
+        #: None: a flush runs whole where it falls (twin sim, where only the total counts).
+        #: A HIL host sets a budget: each step then runs at most that much of the pending
+        #: flush, after its COMMAND is out, so the next frame is not held up behind it
+        self.step_budget_s: float | None = None
         self.rrd_path: Path | None = None
         self._partial: Path | None = None
         self._opened: Opened | None = None
@@ -127,6 +139,9 @@ class RerunSink:
         #: (timeline, log column, "duration" | "timestamp"): time axes beside sim_time
         self._timelines = tuple(sim.timelines)
         poly, tree = reference_curve(sc.trajectory, sc.duration_s)
+        # the reference heading's unwrap grid is built on its first sample: here, before
+        # the run, not inside the first flush of a HIL loop
+        sc.trajectory.sample(np.zeros(1))
         frame = np.vstack([poly, [[sc.x0_m, sc.y0_m]]])
         rec.send_blueprint(build_blueprint(p, steering_hold=sc.steering_hold, shadow=self._shadow, frame_xy=frame,
                                            truth=self._truth))
@@ -164,6 +179,7 @@ class RerunSink:
         self._open_dist: list = []
         self._n_markers = 0
         self._next_flush = time.perf_counter() + self.flush_interval_s
+        self._work = None  # a flush under way, spread over steps (step_budget_s)
 
     def _series(self):
         return ((SERIES if self._truth else HIL_SERIES) + ((HOLD_SERIES,) if self._steering_hold else ())
@@ -182,8 +198,15 @@ class RerunSink:
             d, sd = self._data, sim.shadow_data if self._shadow_paths else None
             self._frames.append((k, d.xpos.copy(), d.xquat.copy(), None if sd is None else sd.xpos.copy(),
                                  None if sd is None else sd.xquat.copy()))
+        budget = self.step_budget_s
+        if budget is not None and self._work is not None:
+            self._work_for(budget)
         if time.perf_counter() >= self._next_flush:
-            self.flush(sim)
+            if budget is None:
+                self.flush(sim)
+            else:
+                self._drain()  # what the budget left of the last one, before taking new rows
+                self._work = self._flush_work(sim)
             self._next_flush = time.perf_counter() + self.flush_interval_s
 
     def on_finish(self, sim: RunRecord, result: Result) -> None:
@@ -193,27 +216,58 @@ class RerunSink:
     # the work -----------------------------------------------------------------------
 
     def flush(self, sim: RunRecord) -> None:
-        """Send the rows and frames logged since the last flush."""
+        """Send the rows and frames logged since the last flush (and what is left of a
+        flush the step budget spread out)."""
+        self._drain()
+        for _ in self._flush_work(sim):
+            pass
+
+    def _drain(self) -> None:
+        work, self._work = self._work, None
+        if work is not None:
+            for _ in work:
+                pass
+
+    def _work_for(self, budget_s: float) -> None:
+        """Run the pending flush's pieces until `budget_s` has passed; a piece is one or a
+        few send_columns calls, tens of microseconds."""
+        end = time.perf_counter() + budget_s
+        for _ in self._work:
+            if time.perf_counter() >= end:
+                return
+        self._work = None
+
+    def _flush_work(self, sim: RunRecord):
+        """The flush, as a generator that yields between pieces of work: run whole by
+        `flush`, or a piece at a time within `step_budget_s` after each step. The rows and
+        frames are taken before any is sent: a Ctrl-C during the sending loses them, where
+        it once left rows without poses for the closing flush to trip on."""
         lo, hi = self._rows_sent, sim.rows
         if hi <= lo:
             return
+        frames, self._frames = self._frames, []
+        self._rows_sent = hi
         rec, p, log = self.rec, self.paths, sim.log
-        fill_truth_errors(sim, lo, hi)
-        xy = np.column_stack([log["x"][lo:hi], log["y"][lo:hi]])
-        log["path_error"][lo:hi] = path_error(xy, self._poly, tree=self._tree)
+        # the truth-derived columns in slices when the work is spread: a whole flush's
+        # rows at once is a piece of milliseconds
+        step = hi - lo if self.step_budget_s is None else PIECE_ROWS
+        for a in range(lo, hi, step):
+            b = min(hi, a + step)
+            fill_truth_errors(sim, a, b)
+            xy = np.column_stack([log["x"][a:b], log["y"][a:b]])
+            log["path_error"][a:b] = path_error(xy, self._poly, tree=self._tree)
+            yield
         t = log["t"][lo:hi]
         index = self._index(log, slice(lo, hi))
+        yield
         for group, leaf, col, _, _ in self._series():
             rec.send_columns(series_path(group, leaf, p), indexes=index,
                              columns=rr.Scalars.columns(scalars=log[col][lo:hi]))
-        self._flush_frames(sim)
+            yield
+        yield from self._send_frames(sim, frames)
         self._log_events(sim, float(t[0]), float(t[-1]))
-        self._rows_sent = hi
 
-    def _flush_frames(self, sim: RunRecord) -> None:
-        # the frames are taken before any is sent: a Ctrl-C during the sending loses them,
-        # where it used to leave rows without poses for the closing flush to trip on
-        frames, self._frames = self._frames, []
+    def _send_frames(self, sim: RunRecord, frames: list[tuple]):
         if not frames:
             return
         rec, p, log = self.rec, self.paths, sim.log
@@ -227,6 +281,7 @@ class RerunSink:
                 q = quat[:, b]
                 rec.send_columns(path, indexes=index, columns=rr.Transform3D.columns(
                     translation=pos[:, b], quaternion=np.column_stack([q[:, 1], q[:, 2], q[:, 3], q[:, 0]])))
+                yield
         z = np.full(len(rows), 0.004)
         a = np.column_stack([log["x"][rows], log["y"][rows], z])
         b = np.column_stack([log["x_ref"][rows], log["y_ref"][rows], z])
@@ -243,6 +298,7 @@ class RerunSink:
                          columns=rr.Arrows3D.columns(origins=b, vectors=heading, colors=colour(_GREEN)))
         rec.send_columns(p.error_rho, indexes=index,
                          columns=rr.Arrows3D.columns(origins=a, vectors=b - a, colors=colour(_RED)))
+        yield
         if self._truth:
             rec.send_columns(p.trail_true, indexes=index,
                              columns=rr.Points3D.columns(positions=a, colors=colour(_BLUE), radii=np.full(n, 0.004)))
