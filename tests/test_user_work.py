@@ -255,3 +255,18 @@ def test_rab_replay_takes_the_speed_of_its_session(tmp_path, capsys):
     replayed = json.loads(_last_json(capsys))
     assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
         {k: v for k, v in live.items() if k not in WALL_KEYS}
+
+
+def test_an_argument_error_reads_as_a_sentence(capsys):
+    # the flag and the rule with a space between ("--backendray needs ..." was one)
+    assert main(["tune", "circle", "--chunk", "0"]) == 2
+    assert _one_line(capsys.readouterr().err) == "twin: --chunk must be >= 1, got 0"
+
+
+def test_the_install_hint_fits_a_source_checkout():
+    from twin.errors import install_hint
+
+    root = Path(__file__).resolve().parents[1]
+    # these tests run from the checkout: pip install 'diffbot-twin[plot]' would fetch the
+    # package from an index rather than install this tree's extra
+    assert install_hint("plot") == f"pip install '{root}[plot]' (this source checkout)"

@@ -24,7 +24,8 @@ class TwinError(Exception):
         """The one line, with the argument named as `name_of` spells it."""
         if self.arg is None:
             return self.message
-        return f"{name_of(self.arg)}{'' if self.message.startswith(' ') else ': '}{self.message.lstrip()}"
+        # " must be ..." reads on from the name ("--chunk must be ..."); anything else after a colon
+        return f"{name_of(self.arg)}{' ' if self.message.startswith(' ') else ': '}{self.message.lstrip()}"
 
     def __str__(self) -> str:
         return self.render()
@@ -56,4 +57,15 @@ def require(module: str, extra: str, what: str) -> None:
     import importlib.util
 
     if importlib.util.find_spec(module) is None:
-        raise TwinError(f"{what} needs the '{extra}' extra: pip install 'diffbot-twin[{extra}]'")
+        raise TwinError(f"{what} needs the '{extra}' extra: {install_hint(extra)}")
+
+
+def install_hint(extra: str) -> str:
+    """How to install an extra: from the source checkout this twin runs from, or from the
+    index when it was installed as a package."""
+    from pathlib import Path
+
+    checkout = Path(__file__).resolve().parents[1]
+    if (checkout / "pyproject.toml").is_file() and (checkout / "twin").is_dir():
+        return f"pip install '{checkout}[{extra}]' (this source checkout)"
+    return f"pip install 'diffbot-twin[{extra}]'"

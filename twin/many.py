@@ -99,8 +99,9 @@ class Runner:
             try:
                 import ray
             except ImportError:
-                raise ScenarioError(" ray needs the ray extra: pip install 'diffbot-twin[ray]'",
-                                    arg="backend") from None
+                from .errors import install_hint
+
+                raise ScenarioError(f"ray needs the ray extra: {install_hint('ray')}", arg="backend") from None
             if not ray.is_initialized():
                 try:
                     ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
