@@ -25,7 +25,7 @@ from hil.session import EVENT, RX, SessionError, read_session
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _parse_doc_examples():
+def doc_examples():
     text = (ROOT / "docs" / "protocol.md").read_text()
     blocks = re.findall(r"```frame\n(.*?)```", text, re.S)
     out = []
@@ -120,7 +120,7 @@ def read_rrd(path: Path) -> dict:
 TWIN = [sys.executable, "-m", "twin.cli"]
 
 
-def _start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
+def start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([*TWIN, "emulate", *args, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     line = proc.stdout.readline()
@@ -128,13 +128,13 @@ def _start_emulator(*args: str) -> tuple[subprocess.Popen, str]:
     return proc, line.split()[1]
 
 
-def _finish(proc: subprocess.Popen) -> tuple[str, str]:
+def finish_emulator(proc: subprocess.Popen) -> tuple[str, str]:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     return proc.communicate(timeout=15)
 
 
-def _wait_for_control(session: Path, *, seconds_of_control: float = 1.0, timeout_s: float = 60.0) -> None:
+def wait_for_control(session: Path, *, seconds_of_control: float = 1.0, timeout_s: float = 60.0) -> None:
     """Until the host's session file shows it in control for a while: a loaded machine
     may take seconds to start a process, and a fault before control is another test."""
     deadline = time.monotonic() + timeout_s
@@ -197,11 +197,11 @@ def needs_firmware(firmware: str) -> None:
             pytest.skip(f"{e} (.ci/run installs it)")
 
 
-def _report(proc) -> dict:
+def emulator_report(proc) -> dict:
     return json.loads(proc.report.strip().splitlines()[-1])
 
 
-def _await(link: Link, cls, timeout_s: float = 2.0):
+def await_frame(link: Link, cls, timeout_s: float = 2.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         item = link.recv(timeout_s=0.1)
@@ -210,9 +210,9 @@ def _await(link: Link, cls, timeout_s: float = 2.0):
     raise AssertionError(f"no {cls.__name__} within {timeout_s} s")
 
 
-def _telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
+def telemetry_after(link: Link, robot_time_s: float) -> P.Telemetry:
     while True:
-        m = _await(link, P.Telemetry).message
+        m = await_frame(link, P.Telemetry).message
         if m.robot_time_us >= robot_time_s * 1e6:
             return m
 
@@ -258,7 +258,7 @@ def error_lines(stderr: str) -> list[str]:
     return [ln for ln in stderr.strip().splitlines() if not EVENT_LINE.match(ln)]
 
 
-def _last_json(capsys) -> str:
+def last_json(capsys) -> str:
     out = capsys.readouterr().out
     start = out.index("{")
     return out[start:]

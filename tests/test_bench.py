@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from twin.firmwares import model_config
 from twin.firmwares.dspic import DsPicFirmware
@@ -15,6 +16,7 @@ from twin.model import load_robot
 from twin.plant import Plant
 
 
+@pytest.mark.slow
 def test_bench_quick_prints_every_figure(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "twin.cli", "bench", "--quick", "--json", "--out", str(out)],
@@ -53,10 +55,10 @@ def test_plant_advance_is_tick_by_tick():
             t = k / 100
             fw.command(3.0 + np.sin(t), 2.0, now_s=t)
             if fast:
-                plant.advance(t, 2)
+                plant.advance_ticks(2)
             else:
-                plant.tick(t)
-                plant.tick(t + 0.005)
+                plant.tick()
+                plant.tick()
         states.append((robot.data.qpos.copy(), robot.data.qvel.copy(), tuple(fw.duty), tuple(fw.counts)))
     assert np.array_equal(states[0][0], states[1][0]) and np.array_equal(states[0][1], states[1][1])
     assert states[0][2:] == states[1][2:]

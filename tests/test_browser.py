@@ -145,7 +145,7 @@ def test_the_recordings_blueprint_opens_the_3d_view_on_the_path(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(_missing() is not None, reason=str(_missing()))
-def test_the_served_viewer_draws_the_3d_twin_and_the_plots(tmp_path):
+def test_the_served_viewer_draws_the_3d_twin_and_the_plots(tmp_path, record_property):
     from playwright.sync_api import sync_playwright
 
     grpc, web = _free_port(), _free_port()
@@ -178,7 +178,8 @@ def test_the_served_viewer_draws_the_3d_twin_and_the_plots(tmp_path):
                     proc.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-    print(f"rendered after {elapsed:.1f} s: {figures}")
+    record_property("rendered_after_s", round(elapsed, 1))
+    record_property("figures_drawn", figures)
     assert _ok(figures), f"not drawn after {elapsed:.0f} s: {figures}; screenshot in {tmp_path / 'viewer.png'}"
 
 

@@ -93,6 +93,7 @@ def test_excitation_checks_its_arguments():
 # -- the fit --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_nominal_session_changes_nothing_beyond_its_intervals(nominal_fit):
     cal = nominal_fit
     assert cal.free == ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2")
@@ -127,6 +128,7 @@ def _recovered(seed: int, tmp_path, names, tolerance: float):
     return cal, before, after
 
 
+@pytest.mark.slow
 def test_hidden_motor_comes_back_within_5_percent(tmp_path):
     # the hidden robot's motor and rotor 30 % off at most; damping and mass as the MJCF
     # has them, as the fit assumes (see test_fixed_values_off_move_the_scale_not_k)
@@ -139,9 +141,17 @@ def test_hidden_motor_comes_back_within_5_percent(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [2, 3, 4])
-def test_more_hidden_draws(seed, tmp_path):
-    _recovered(seed, tmp_path, ("motor_resistance_ohm", "motor_constant_nm_a", "rotor_armature_kgm2",
-                                "caster_friction"), 0.05)
+def test_more_hidden_draws(seed, tmp_path, record_property):
+    cal, before, after = _recovered(seed, tmp_path, ("motor_resistance_ohm", "motor_constant_nm_a",
+                                                     "rotor_armature_kgm2", "caster_friction"), 0.05)
+    record_property("rms_counts", [cal.rms_counts_before, cal.rms_counts_after])
+    record_property("closed_loop_angle_rms_counts", [before.angle_rms_counts, after.angle_rms_counts])
+    # the fit explains the session to under an encoder count (0.32-0.71 for these seeds:
+    # the caster's friction, hidden too, is a parameter it may leave fixed, so the motor
+    # alone's 0.35 is not its bound), and the calibrated twin's closed loop follows the
+    # session where the nominal one does not, as for the motor alone
+    assert cal.rms_counts_after < 1.0 < 100 < cal.rms_counts_before
+    assert after.angle_rms_counts < 0.5 < 5 < before.angle_rms_counts
 
 
 @pytest.mark.slow

@@ -8,10 +8,10 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from helpers import wait_until
 
 from twin.cli import main
 
@@ -132,6 +132,7 @@ def _cells(line: str) -> list[str]:
     return [c.strip() for c in line.strip().strip("|").split("|")]
 
 
+@pytest.mark.slow
 def test_paper_prints_the_comparison_table_with_its_thresholds(tmp_path, capsys):
     assert main(["paper", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -220,11 +221,11 @@ def test_a_failed_run_leaves_no_folder_it_made_and_keeps_the_users(tmp_path, cap
 
 
 def _wait_for(path, proc, *, size, timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while not (path.exists() and path.stat().st_size > size):
+    def grown() -> bool:
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, f"{path} never appeared"
-        time.sleep(0.01)
+        return path.exists() and path.stat().st_size > size
+
+    wait_until(grown, f"{path} past {size} bytes", timeout_s=timeout)
 
 
 def test_ctrl_c_leaves_no_empty_folder_and_names_the_partial_recording(tmp_path):

@@ -101,7 +101,7 @@ class PyRobot:
             emu.t = t
             # Emulator.run's tick body: the port, the plant, TELEMETRY on telemetry ticks
             emu._service_port(t)
-            emu.plant.tick(t)
+            emu.plant.tick()
             emu._robot_faults(t)  # a reboot(), when asked for
             if emu.streaming and self.k % emu.ticks_per_telemetry == 0:
                 emu._send_telemetry(t)
@@ -659,9 +659,9 @@ def test_every_rule_quotes_the_document():
 def test_the_emulators_info_is_the_documents_example_byte_for_byte():
     """docs/protocol.md's INFO example is what the emulator (firmware 0.5.0, the model's
     defaults) sends, wheel limit and supply included."""
-    from helpers import _parse_doc_examples
+    from helpers import doc_examples
 
-    (wire,) = [w for name, _kv, _body, w in _parse_doc_examples() if name == "INFO"]
+    (wire,) = [w for name, _kv, _body, w in doc_examples() if name == "INFO"]
     robot = PyRobot()
     try:
         robot.send(P.encode(P.Hello(P.LAYOUT_HASH), 0))

@@ -40,10 +40,11 @@ def test_paper_pid_step_response_settles_without_overshoot(setpoint, record_prop
     t, w = _step_response(setpoint, seconds=6.0)
     tau = float(t[np.argmax(w >= (1 - math.exp(-1)) * setpoint)])
     record_property("time_constant_s", tau)
-    print(f"wheel PID step to {setpoint} rad/s: time constant {tau:.3f} s, peak {w.max():.3f} rad/s")
+    record_property("time_constant_s", tau)
+    record_property("peak_rad_s", float(w.max()))
     assert w.max() <= setpoint * 1.01  # no overshoot beyond encoder-quantization ripple
     assert abs(np.mean(w[t > 5.0]) - setpoint) < 0.01 * setpoint  # settles: integral action
-    # DESIGN.md's planning figure for these gains is ~0.7 s; first order from the PI's
+    # about 0.7 s for these gains (the paper's PI is slow: docs/hil.md); first order from the PI's
     # zero and the loop gain ki * 9.9 rad/s per unit duty gives (1 + kp K) / (ki K)
     K = 9.9
     assert tau == pytest.approx((1 + 0.0127 * K) / (0.1573 * K), rel=0.15)

@@ -32,23 +32,24 @@ def _make(target: str, build: Path) -> str:
     return r.stdout + r.stderr  # simavr prints the simulated UART on either, by version
 
 
-def test_the_328p_image_builds_and_fits(tmp_path):
+def test_the_328p_image_builds_and_fits(tmp_path, record_property):
     _need("avr-gcc", "avr-size", "avr-objcopy")
     out = _make("avr", tmp_path)
     program = int(re.search(r"Program:\s+(\d+) bytes", out).group(1))
     data = int(re.search(r"Data:\s+(\d+) bytes", out).group(1))
-    print(f"\nATmega328P: {program} bytes of flash of 32768, {data} bytes of static RAM of 2048")
+    record_property("flash_bytes_of_32768", program)
+    record_property("static_ram_bytes_of_2048", data)
     assert program <= 32768 - 2048  # room left for the largest (2 KB) bootloader
     assert data <= 1024  # half the RAM left for the stack (the deepest call takes about 250 bytes)
     assert (tmp_path / "avr" / "diffbot_fw.hex").stat().st_size > 0
 
 
-def test_simavr_cycle_counts_keep_the_papers_rates_with_room(tmp_path):
+def test_simavr_cycle_counts_keep_the_papers_rates_with_room(tmp_path, record_property):
     _need("avr-gcc", "simavr")
     out = _make("avr-timing", tmp_path)
     line = re.sub(r"\x1b\[[0-9;]*m", "", out)  # simavr colours its UART's output
     fig = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", line)}
-    print(f"\nsimavr cycles: {fig}")
+    record_property("simavr_cycles", fig)
     assert fig["armed"] == 1 and fig["telemetry_bytes"] == 51  # the harness ran the real path
     period = F_CPU / 200  # the paper's 200 Hz firmware, 100 Hz telemetry
     per_telemetry = fig["telemetry"] + fig["rx_command"]

@@ -29,7 +29,7 @@ try:
 except CFirmwareUnavailable as e:  # no cc: the module says why and runs nothing
     pytest.skip(f"{e} (.ci/run installs it)", allow_module_level=True)
 
-from helpers import _parse_doc_examples, fuzz_pieces
+from helpers import doc_examples, fuzz_pieces
 
 F32 = np.float32
 
@@ -72,7 +72,7 @@ def test_crc_cobs_and_layout_hash_are_the_protocols():
 
 
 def test_the_documents_example_frames_decode_and_the_answers_are_the_documents_bytes():
-    ex = {name: (kv, body, wire) for name, kv, body, wire in _parse_doc_examples()}
+    ex = {name: (kv, body, wire) for name, kv, body, wire in doc_examples()}
     for _name, (_kv, body, wire) in ex.items():
         assert c_cobs_decode(wire[1:-1]) == body and c_cobs_encode(body) == wire[1:-1]
         fw = CFirmware(model_config())
@@ -142,7 +142,7 @@ def _feed_both(stream: bytes, rng) -> tuple[CFirmware, P.Decoder, int]:
     return fw, dec, len(frames(bytes(sent)))
 
 
-def test_the_fuzz_corpus_through_the_c_core_counts_as_the_python_decoder_does(request):
+def test_the_fuzz_corpus_through_the_c_core_counts_as_the_python_decoder_does(request, record_property):
     total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
     stream = _corpus(total)
     fw, dec, n_sent = _feed_both(stream, np.random.default_rng(7))
@@ -152,7 +152,8 @@ def test_the_fuzz_corpus_through_the_c_core_counts_as_the_python_decoder_does(re
     assert fw.dropped_frames == (s.oversize + s.cobs_errors + s.crc_failures + s.version_mismatch + s.unknown_type
                                  + s.bad_length)
     assert n_sent > 100  # it answered (INFO, GAINS_ACK, PONG, TELEMETRY), all of it well-formed
-    print(f"\nC fuzz: {len(stream)} bytes, counts equal to the Python decoder's: {fw.rx_stats}")
+    record_property("bytes", len(stream))
+    record_property("rx_stats", fw.rx_stats)
 
 
 @settings(max_examples=300, deadline=None)
@@ -219,12 +220,12 @@ def _drive(fws, n_ticks: int, seed: int, *, kd: float = 0.0):
     return out, sat
 
 
-def test_duties_equal_the_python_firmwares_to_f32_rounding():
+def test_duties_equal_the_python_firmwares_to_f32_rounding(record_property):
     """Tolerance: the C core rounds each operation to f32 (2^-24 relative), the Python
     to f64. The integral carries its rounding from tick to tick, at most half an f32 ulp
     of a value under 2 (2^-23) a tick; the other terms are rounded afresh each tick (a
     few 2^-23). So after n ticks |duty_C - duty_py| <= (n + 4) 2^-23, a worst case; the
-    typical difference (a random walk) is far smaller, and is printed."""
+    typical difference (a random walk) is far smaller, and is recorded."""
     for kd in (0.0, 0.002):
         cfg = model_config(kd=kd)
         out, sat = _drive([DsPicFirmware(cfg), CFirmware(cfg)], 4000, seed=3, kd=kd)
@@ -236,12 +237,12 @@ def test_duties_equal_the_python_firmwares_to_f32_rounding():
         assert saturating.sum() > 100 and (~saturating).sum() > 100  # both regimes visited
         clear = np.abs(np.abs(out[:, 0]) - 1.0) > 1e-4  # away from the limit, the flags agree
         assert np.array_equal(sat[:, 0][clear], sat[:, 1][clear])
-        print(f"\nkd={kd}: max |duty_C - duty_py| {diff.max():.2e} over {len(out)} ticks "
-              f"(bound {bound[-1, 0]:.1e}), median {np.median(diff):.1e}")
+        record_property(f"kd={kd}_max_duty_diff", float(diff.max()))
+        record_property(f"kd={kd}_median_duty_diff", float(np.median(diff)))
 
 
 class _F32Firmware:
-    """twin/firmware.py + controllers/pid.py's arithmetic in numpy float32: the C core's
+    """twin/firmwares/dspic.py + controllers/pid.py's arithmetic in numpy float32: the C core's
     claimed operations and order. Only what this test drives: armed, no watchdog trip."""
 
     def __init__(self, cfg) -> None:
@@ -360,40 +361,40 @@ def test_the_watchdog_counts_whole_microseconds_and_trips_only_past_its_period()
 
 
 def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
-    from helpers import _await, _telemetry_after, emulator
+    from helpers import await_frame, emulator, telemetry_after
 
     from hil.link import Link
 
     with emulator("line", "--speed", "2", "--firmware", "c") as emu, Link.open(emu.port) as link:
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        info = _await(link, P.Info).message
+        info = await_frame(link, P.Info).message
         assert (info.layout_hash, info.fw_major, info.fw_minor) == (P.LAYOUT_HASH, 0, 6)
         assert info.encoder_cpr == 6400 and info.firmware_rate_hz == 200 and info.telemetry_rate_hz == 100
         seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
-        ack = _await(link, P.GainsAck).message
+        ack = await_frame(link, P.GainsAck).message
         assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == F32(0.2)
-        t = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+        t = await_frame(link, P.Telemetry).message.robot_time_us * 1e-6
         link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
-        m = _telemetry_after(link, t + 0.05)
+        m = telemetry_after(link, t + 0.05)
         assert m.status & P.STATUS_ARMED and m.duty_left > 0.2  # kp 0.2 on a 5 rad/s step
         # silence: the watchdog brakes and latches; setpoints without ARM leave it so
-        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.3)
+        m = telemetry_after(link, m.robot_time_us * 1e-6 + 0.3)
         assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0
         for _ in range(10):
             link.send(P.Command(4.0, 4.0, P.ENABLE))
-            m = _await(link, P.Telemetry).message
+            m = await_frame(link, P.Telemetry).message
         assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG
         last = link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
         link.tx_seq.next_out = 0  # replay an old sequence number
         link.send(P.Command(9.0, 9.0, P.ENABLE))
-        m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.05)
+        m = telemetry_after(link, m.robot_time_us * 1e-6 + 0.05)
         assert m.status & P.STATUS_ARMED and not m.status & P.STATUS_WATCHDOG
         assert m.stale_commands == 1 and m.last_command_seq == last
 
 
 def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, speed: str):
     """(metrics, log) of one `twin hil` run, or (None, the error line) when its link failed."""
-    from helpers import _last_json
+    from helpers import last_json
 
     from twin.cli import main
 
@@ -404,12 +405,12 @@ def _hil_run(tmp_path, capsys, scenario: str, firmware: str, duration: str, spee
     if rc == 1:  # the link failed mid-run: on a loaded machine, the emulator starved
         return None, capsys.readouterr().err.strip()
     assert rc == 0, capsys.readouterr().err
-    m = json.loads(_last_json(capsys))
+    m = json.loads(last_json(capsys))
     log = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
     return m, log
 
 
-def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -> float:
+def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str, record_property) -> float:
     runs = {}
     for fw in ("dspic", "c"):
         # a run in which the machine stalled the host past the watchdog (two cores shared
@@ -417,10 +418,10 @@ def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -
         for attempt in range(3):
             m, log = _hil_run(tmp_path / f"{attempt}", capsys, scenario, fw, duration, speed)
             if m is None:
-                print(f"\n{fw} run {attempt}: the link failed ({log}); again")
+                record_property(f"{fw}_run_{attempt}_retried", f"the link failed ({log})")
             elif np.any(log["status"].astype(int) & P.STATUS_WATCHDOG):
-                print(f"\n{fw} run {attempt}: the host stalled past the watchdog (late warnings "
-                      f"{m['link']['late_warnings']}); again")
+                record_property(f"{fw}_run_{attempt}_retried", "the host stalled past the watchdog (late warnings "
+                                f"{m['link']['late_warnings']})")
             else:
                 break
         else:
@@ -431,23 +432,28 @@ def _same_tracking(tmp_path, capsys, scenario: str, duration: str, speed: str) -
         runs[fw] = log
     a, b = runs["dspic"], runs["c"]
     d = math.hypot(a["x"][-1] - b["x"][-1], a["y"][-1] - b["y"][-1])
-    print(f"\n{scenario} {duration} s: C firmware ends {d * 1e3:.3f} mm from the Python firmware")
     return d
 
 
-def test_sil_tracks_like_the_python_firmware(tmp_path, capsys):
+@pytest.mark.realtime
+def test_sil_tracks_like_the_python_firmware(tmp_path, capsys, record_property):
     """The host against `twin emulate --firmware c` and against the Python firmware: the
     same law, plant and timing, so the same path to well under a millimetre. Speed 2, so a
     loaded machine's stall of the host (100 ms of wall time) is needed to trip a watchdog."""
-    assert _same_tracking(tmp_path, capsys, "hypotrochoid", "20", "2") < 1e-3
+    d = _same_tracking(tmp_path, capsys, "hypotrochoid", "20", "2", record_property)
+    record_property("c_from_python_firmware_m", d)
+    assert d < 1e-3
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario, duration", [("lissajous", "100"), ("hypotrochoid", "150")])
-def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration):
+def test_sil_runs_the_papers_experiments_like_the_python_firmware(tmp_path, capsys, scenario, duration,
+                                                                  record_property):
     """Six minutes of wall time for the pair (speed 2, so a loaded machine rarely starves
     a run): CI runs it; `-m 'not slow'` leaves it out of a quick local run."""
-    assert _same_tracking(tmp_path, capsys, scenario, duration, "2") < 1e-3
+    d = _same_tracking(tmp_path, capsys, scenario, duration, "2", record_property)
+    record_property("c_from_python_firmware_m", d)
+    assert d < 1e-3
 
 
 def test_the_receive_path_under_asan_and_ubsan_keeps_its_promises(tmp_path):

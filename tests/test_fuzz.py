@@ -58,7 +58,7 @@ def test_frames_in_any_garbage_and_chunking_come_out(parts, tail, cuts):
     assert all(w in it for w in want), "a valid frame was lost"  # want is a subsequence of got
 
 
-def test_seeded_stress(request):
+def test_seeded_stress(request, record_property):
     total = 50_000_000 if request.config.getoption("--slow") else 1_200_000
     rng = np.random.default_rng(2026)
     dec = P.Decoder()
@@ -92,9 +92,10 @@ def test_seeded_stress(request):
     assert false_accepts <= expected + 5 * np.sqrt(expected) + 3, (false_accepts, expected)
     s = dec.stats
     assert s.bytes_in == len(stream) and s.frames == len(bodies)
-    print(f"\nfuzz: {len(stream)} bytes, {len(sent_valid)} valid frames all recovered, {mutated} mutated frames, "
-          f"{garbage_runs} garbage runs; {false_accepts} corrupted frames accepted "
-          f"(bound from the CRC: {expected:.2f}); drops {s.as_dict()}")
+    for name, value in (("bytes", len(stream)), ("valid_frames_recovered", len(sent_valid)), ("mutated", mutated),
+                        ("garbage_runs", garbage_runs), ("corrupted_accepted", false_accepts),
+                        ("crc_bound", expected), ("drops", s.as_dict())):
+        record_property(name, value)
 
 
 def test_decoder_survives_every_single_byte_value_stream():
@@ -106,7 +107,7 @@ def test_decoder_survives_every_single_byte_value_stream():
     assert f.message.token == 42
 
 
-def test_random_frames_pass_the_crc_at_the_rate_of_a_16_bit_check():
+def test_random_frames_pass_the_crc_at_the_rate_of_a_16_bit_check(record_property):
     """Well-formed frames (valid COBS, right version, type and length) with random payload
     and CRC bytes: the CRC alone decides, and lets about 1 in 65 536 through."""
     rng = np.random.default_rng(16)
@@ -119,5 +120,6 @@ def test_random_frames_pass_the_crc_at_the_rate_of_a_16_bit_check():
         if P.parse_body(body) is not None:
             accepted += 1
     expected = n / 65536
-    print(f"\ncrc: {accepted} of {n} random well-formed frames accepted (2^-16 predicts {expected:.1f})")
+    record_property("accepted_of_n", [accepted, n])
+    record_property("expected_at_2^-16", expected)
     assert expected - 5 * np.sqrt(expected) <= accepted <= expected + 5 * np.sqrt(expected)

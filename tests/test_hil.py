@@ -14,16 +14,17 @@ import numpy as np
 import pytest
 from helpers import (
     WALL_KEYS,
-    _await,
-    _last_json,
-    _report,
-    _telemetry_after,
+    await_frame,
     emulator,
+    emulator_report,
     error_lines,
+    last_json,
     needs_firmware,
     needs_socat,
+    telemetry_after,
     telemetry_until,
     wait_link_drained,
+    wait_until,
 )
 
 from hil import protocol as P
@@ -35,7 +36,7 @@ from twin.cli import main
 def test_handshake_and_set_gains_really_change_the_pids():
     with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        info = _await(link, P.Info).message
+        info = await_frame(link, P.Info).message
         assert info.layout_hash == P.LAYOUT_HASH and info.encoder_cpr == 6400
         assert info.firmware_rate_hz == 200 and info.watchdog_ms == 200
         assert info.kp == pytest.approx(0.0127) and info.ki == pytest.approx(0.1573)
@@ -45,39 +46,39 @@ def test_handshake_and_set_gains_really_change_the_pids():
             seq = link.send(P.Command(5.0, 5.0, P.ENABLE | P.ARM))
             # from the frame that reports the step applied (however late it arrived), a few
             # PID ticks into it
-            while (m := _await(link, P.Telemetry).message).last_command_seq != seq:
+            while (m := await_frame(link, P.Telemetry).message).last_command_seq != seq:
                 pass
-            m = _telemetry_after(link, m.robot_time_us * 1e-6 + 0.02)
+            m = telemetry_after(link, m.robot_time_us * 1e-6 + 0.02)
             link.send(P.Command(0.0, 0.0, 0))
             return m.duty_left
 
         duty_paper = first_duty()
         seq = link.send(P.SetGains(kp=0.2, ki=0.1573, kd=0.0))
-        ack = _await(link, P.GainsAck).message
+        ack = await_frame(link, P.GainsAck).message
         assert ack.acked_seq == seq and ack.result == P.GAINS_OK and ack.kp == pytest.approx(0.2)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        assert _await(link, P.Info).message.kp == pytest.approx(0.2)  # the gains in force
+        assert await_frame(link, P.Info).message.kp == pytest.approx(0.2)  # the gains in force
         # the step again from rest: both wheels' counters still for two frames running
         still = 0
         while still < 2:
-            m = _await(link, P.Telemetry).message
+            m = await_frame(link, P.Telemetry).message
             still = still + 1 if m.w_left == 0.0 and m.w_right == 0.0 else 0
         duty_new = first_duty()
         # same step, a proportional gain 16x higher: the duty a few ticks in is far larger
         assert duty_new > 4 * duty_paper > 0
         bad = link.send(P.SetGains(kp=float("nan"), ki=0.0, kd=0.0))
-        ack = _await(link, P.GainsAck).message
+        ack = await_frame(link, P.GainsAck).message
         assert ack.acked_seq == bad and ack.result == P.GAINS_REJECTED and ack.kp == pytest.approx(0.2)
 
 
 def test_watchdog_stops_the_wheels_and_stays_latched():
     with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        _await(link, P.Info)
-        t0 = _await(link, P.Telemetry).message.robot_time_us * 1e-6
+        await_frame(link, P.Info)
+        t0 = await_frame(link, P.Telemetry).message.robot_time_us * 1e-6
         last = None
         while True:  # drive for 1 s of robot time, one command per telemetry frame
-            m = _await(link, P.Telemetry).message
+            m = await_frame(link, P.Telemetry).message
             link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
             last = m.robot_time_us * 1e-6
             if last > t0 + 1.0:
@@ -86,36 +87,34 @@ def test_watchdog_stops_the_wheels_and_stays_latched():
         # the host goes silent
         stopped_at = None
         while stopped_at is None:
-            m = _await(link, P.Telemetry).message
+            m = await_frame(link, P.Telemetry).message
             if not m.status & P.STATUS_ARMED:
                 stopped_at = m.robot_time_us * 1e-6
                 assert m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0 and m.duty_right == 0.0
         assert stopped_at - last <= 0.25, stopped_at - last
         # setpoints without ARM do not re-arm it: the latch
         for _ in range(20):
-            m = _await(link, P.Telemetry).message
+            m = await_frame(link, P.Telemetry).message
             link.send(P.Command(4.0, 4.0, P.ENABLE))
         assert not m.status & P.STATUS_ARMED and m.status & P.STATUS_WATCHDOG and m.duty_left == 0.0
         link.send(P.Command(4.0, 4.0, P.ENABLE | P.ARM))
-        m = _await(link, P.Telemetry).message
-        m = _await(link, P.Telemetry).message
+        m = await_frame(link, P.Telemetry).message
+        m = await_frame(link, P.Telemetry).message
         assert m.status & P.STATUS_ARMED and not m.status & P.STATUS_WATCHDOG
 
 
 def test_stale_commands_are_counted_not_applied():
     with emulator("line", "--speed", "2") as emu, Link.open(emu.port) as link:
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        _await(link, P.Info)
+        await_frame(link, P.Info)
         link.send(P.Command(1.0, 1.0, P.ENABLE | P.ARM))
         link.tx_seq.next_out = 0  # replay an old sequence number
         link.send(P.Command(9.0, 9.0, P.ENABLE))
         # wait for the frame that reports the stale one (older frames may be queued)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            m = _await(link, P.Telemetry).message
-            if m.stale_commands >= 1:
-                break
-        assert m.stale_commands >= 1 and m.last_command_seq == 1
+        seen = []
+        wait_until(lambda: seen.append(await_frame(link, P.Telemetry).message) or seen[-1].stale_commands >= 1,
+                   "a TELEMETRY counting the stale COMMAND", timeout_s=5, every_s=0)
+        assert seen[-1].last_command_seq == 1
 
 
 def _final_xy(csv_path: Path) -> tuple[float, float]:
@@ -124,6 +123,7 @@ def _final_xy(csv_path: Path) -> tuple[float, float]:
     return float(rows[-1]["x"]), float(rows[-1]["y"])
 
 
+@pytest.mark.realtime
 def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     assert main(["sim", "hypotrochoid", "--duration", "20", "--out", str(tmp_path / "sim")]) == 0
     # --speed 2: a firmware tick is 2.5 ms of wall time, room for a COMMAND to land on the
@@ -131,7 +131,7 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     # COMMAND moved the end by 12 mm in a clean CI run)
     assert main(["hil", "hypotrochoid", "--duration", "20", "--speed", "2", "--out", str(tmp_path / "hil"),
                  "--record", str(tmp_path / "s.twinsession"), "--json"]) == 0
-    metrics = json.loads(_last_json(capsys))
+    metrics = json.loads(last_json(capsys))
     xs, ys = _final_xy(tmp_path / "sim" / "timeseries.csv")
     xh, yh = _final_xy(tmp_path / "hil" / "timeseries.csv")
     assert np.hypot(xs - xh, ys - yh) < 0.01, (xs, ys, xh, yh)
@@ -144,7 +144,7 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     assert metrics["shadow"]["encoder_divergence_max_counts"] <= 5
     # the replay gives the live run's numbers
     assert main(["replay", str(tmp_path / "s.twinsession"), "--json", "--out", str(tmp_path / "replay")]) == 0
-    replayed = json.loads(_last_json(capsys))
+    replayed = json.loads(last_json(capsys))
     assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
         {k: v for k, v in metrics.items() if k not in WALL_KEYS}
     live = np.genfromtxt(tmp_path / "hil" / "timeseries.csv", delimiter=",", names=True)
@@ -153,6 +153,7 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
         assert np.array_equal(live[col], again[col], equal_nan=True), col
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("firmware", ["dspic", "c"])
 def test_injected_faults_are_counted_on_both_sides(firmware):
     """The faults act on the robot's frames on their way out and the host's on their way
@@ -162,7 +163,7 @@ def test_injected_faults_are_counted_on_both_sides(firmware):
                   firmware=firmware) as emu:
         link = Link.open(emu.port)
         link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-        _await(link, P.Info)
+        await_frame(link, P.Info)
 
         def answer(m) -> None:  # a COMMAND back for every TELEMETRY
             if isinstance(m, P.Telemetry):
@@ -174,7 +175,7 @@ def test_injected_faults_are_counted_on_both_sides(firmware):
         wait_link_drained(link)
         st = link.stats()
         link.close()
-    rep = _report(emu)
+    rep = emulator_report(emu)
     lost = rep["dropped"] + rep["corrupted"]
     assert rep["dropped"] > 10 and rep["corrupted"] > 10
     # every corrupted frame is rejected by some check (CRC, COBS, length), none passes
@@ -190,15 +191,17 @@ def test_injected_faults_are_counted_on_both_sides(firmware):
     assert rep["rx_frames"] + rep["dropped_in"] + rep["corrupted_in"] == rep["frames_in"]
 
 
+@pytest.mark.realtime
 def test_a_run_over_a_noisy_link_goes_on(tmp_path, capsys):
     rc = main(["hil", "circle", "--duration", "6", "--speed", "5", "--drop", "0.02", "--corrupt", "0.02",
                "--json"])
     assert rc == 0
-    m = json.loads(_last_json(capsys))
+    m = json.loads(last_json(capsys))
     assert m["link"]["seq_gaps"] > 0 and m["link"]["crc_failures"] + m["link"]["resyncs"] > 0
     assert m["duration_s"] == 6.0
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("fault, words", [("--silent-at", "no telemetry for 250 ms"),
                                           ("--close-at", "the port went away")])
 def test_host_exits_with_one_line_when_the_robot_goes_away(tmp_path, fault, words):
@@ -235,6 +238,7 @@ def test_a_port_that_does_not_exist_or_is_busy_is_one_line_exit_2(tmp_path, caps
     assert len(err) == 1 and emu.port in err[0]
 
 
+@pytest.mark.realtime
 @needs_socat
 def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
     robot, host = tmp_path / "robot", tmp_path / "host"
@@ -242,10 +246,7 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
     def start_socat():
         p = subprocess.Popen(["socat", f"pty,raw,echo=0,link={robot}", f"pty,raw,echo=0,link={host}"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 5
-        while not (robot.exists() and host.exists()):
-            assert time.monotonic() < deadline, "socat did not make its ptys"
-            time.sleep(0.02)
+        wait_until(lambda: robot.exists() and host.exists(), "socat's ptys", timeout_s=5, every_s=0.02)
         return p
 
     socat = start_socat()
@@ -255,9 +256,9 @@ def test_reconnect_after_the_link_is_cut_and_restored(tmp_path, capsys):
                "--reconnect", "10", "--record", str(session), "--json"]
         hostp = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            from helpers import _wait_for_control
+            from helpers import wait_for_control
 
-            _wait_for_control(session, seconds_of_control=2.0)
+            wait_for_control(session, seconds_of_control=2.0)
             socat.terminate()
             socat.wait(timeout=5)
             time.sleep(0.6)  # the cable is out
@@ -334,7 +335,7 @@ def test_hil_recording_mirrors_on_the_sim_paths_and_replays_the_same(tmp_path):
 def test_passive_host_listens_and_sends_nothing(capsys):
     with emulator("circle", "--speed", "4") as emu:
         assert main(["hil", "circle", "--port", emu.port, "--passive", "--duration", "2", "--json"]) == 0
-    m = json.loads(_last_json(capsys))
+    m = json.loads(last_json(capsys))
     # HELLO and the PINGs only: no COMMAND, so the robot never armed and never moved
     assert m["link"]["frames_sent"] == 1 + 5
     assert m["max_wheel_speed_rad_s"] == 0.0
@@ -348,7 +349,7 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
     raw = session.read_bytes()
     torn.write_bytes(raw[: len(raw) - 7])  # an unplug mid-record
     assert main(["replay", str(torn), "--json"]) == 0
-    m = json.loads(_last_json(capsys))
+    m = json.loads(last_json(capsys))
     assert m["replay"]["truncated"] is True and m["duration_s"] == 2.0
     # cut at half way: the replay says how much run the file holds, and the speed over that
     half = tmp_path / "half.twinsession"
@@ -360,7 +361,7 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
         pos += RECORD.size + RECORD.unpack_from(raw, pos)[2]
     half.write_bytes(raw[: pos + RECORD.size // 2])
     assert main(["replay", str(half), "--json", "--out", str(tmp_path / "h")]) == 0
-    m = json.loads(_last_json(capsys))
+    m = json.loads(last_json(capsys))
     held = np.genfromtxt(tmp_path / "h" / "timeseries.csv", delimiter=",", names=True)["t"][-1]
     # the CSV writes 9 significant digits (twin.outputs): 0.9500000000000001 s reads 0.95
     assert m["replay"]["truncated"] is True and 0.5 < float(f"{m['duration_s']:.9g}") == held < 1.7

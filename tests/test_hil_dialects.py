@@ -8,18 +8,19 @@ import json
 
 import numpy as np
 import pytest
-from helpers import WALL_KEYS, _finish, _last_json, _start_emulator
+from helpers import WALL_KEYS, finish_emulator, last_json, start_emulator
 
 from twin.cli import main
 
 HAS_SYSID = importlib.util.find_spec("scipy") is not None and importlib.util.find_spec("absl") is not None
 
 
+@pytest.mark.realtime
 def test_the_law_drives_a_ros_arduino_bridge_board_and_replay_is_the_live_run(tmp_path, capsys):
     session = tmp_path / "rab.twinsession"
     assert main(["hil", "hypotrochoid", "--firmware", "ros_arduino_bridge", "--duration", "20",
                  "--record", str(session), "--json"]) == 0
-    live = json.loads(_last_json(capsys))
+    live = json.loads(last_json(capsys))
     link = live["link"]
     assert live["firmware"] == "ros_arduino_bridge" and link["dialect"] == "ros_arduino_bridge"
     # one command per 33 ms PID frame, kept at 95 % or better on a loaded machine
@@ -30,7 +31,7 @@ def test_the_law_drives_a_ros_arduino_bridge_board_and_replay_is_the_live_run(tm
     # at 20 s through odometry; the paper's protocol: 16 cm)
     assert live["path_error_final_m"] < 0.2 and live["rho_final_m"] < live["V_initial"] + 1
     assert main(["replay", str(session), "--json"]) == 0
-    replayed = json.loads(_last_json(capsys))
+    replayed = json.loads(last_json(capsys))
     assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
         {k: v for k, v in live.items() if k not in WALL_KEYS}
 
@@ -46,6 +47,7 @@ def test_ros_arduino_bridge_refuses_what_it_cannot_do(capsys, args, words):
     assert len(err) == 1 and words in err[0], err
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAS_SYSID, reason="mujoco.sysid's dependencies are the sysid extra: "
                                           "pip install '.[sysid]' (CI installs it)")
 def test_an_excite_session_calibrates_the_twin_to_a_robot_it_does_not_match(tmp_path, capsys):
@@ -58,18 +60,18 @@ def test_an_excite_session_calibrates_the_twin_to_a_robot_it_does_not_match(tmp_
               "rotor_armature_kgm2": float(nominal.model.actuator_armature[nominal.left.actuator]) * 1.25}
     robot_xml = write_model(hidden, tmp_path / "hidden.xml")[0]
     # the emulated robot is the hidden one; the host's twin is the nominal model
-    emu, port = _start_emulator("circle", "--set", f'model="{robot_xml}"', "--telemetry-rate", "200",
+    emu, port = start_emulator("circle", "--set", f'model="{robot_xml}"', "--telemetry-rate", "200",
                                 "--speed", "4")
     session = tmp_path / "excite.twinsession"
     try:
         assert main(["hil", "circle", "--port", port, "--excite", "--duration", "30", "--record", str(session),
                      "--json"]) == 0
     finally:
-        _finish(emu)
+        finish_emulator(emu)
     capsys.readouterr()
     out = tmp_path / "calibrated.xml"
     assert main(["calibrate", str(session), "--out", str(out), "--json"]) == 0
-    cal = json.loads(_last_json(capsys))
+    cal = json.loads(last_json(capsys))
     par = cal["parameters"]
     free = [n for n, p in par.items() if p["fixed"] is None]
     assert set(hidden) <= set(free)
@@ -111,7 +113,7 @@ def test_a_session_that_excites_too_little_is_one_line(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_SYSID, reason="mujoco.sysid's dependencies are the sysid extra: "
                                           "pip install '.[sysid]' (CI installs it)")
-def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_path, capsys):
+def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_path, capsys, record_property):
     """Calibrate on a 30 s excite session of a robot 20-25 % off the twin, then run a fresh
     60 s hypotrochoid against that robot twice: the shadow on the nominal model, and on
     the calibrated one."""
@@ -127,13 +129,13 @@ def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_pa
     def run(*args: str, tel: str = "100") -> dict:
         # real time: at --speed 2 one CI run in four saw a late COMMAND open the calibrated
         # shadow's gap to 1.9 mm (0.37-0.40 mm in the others)
-        emu, port = _start_emulator(args[0], "--set", f'model="{robot_xml}"', "--telemetry-rate", tel,
+        emu, port = start_emulator(args[0], "--set", f'model="{robot_xml}"', "--telemetry-rate", tel,
                                     "--speed", "1")
         try:
             assert main(["hil", *args, "--port", port, "--json"]) == 0
         finally:
-            _finish(emu)
-        return json.loads(_last_json(capsys))
+            finish_emulator(emu)
+        return json.loads(last_json(capsys))
 
     session = tmp_path / "excite.twinsession"
     run("circle", "--excite", "--duration", "30", "--record", str(session), tel="200")
@@ -142,6 +144,6 @@ def test_the_calibrated_shadow_follows_the_robot_the_nominal_one_does_not(tmp_pa
     plain = run("hypotrochoid", "--duration", "60")["shadow"]["position_divergence_max_m"]
     fitted = run("hypotrochoid", "--duration", "60", "--set",
                  f'model="{tmp_path / "calibrated.xml"}"')["shadow"]["position_divergence_max_m"]
-    print(f"\nshadow divergence over 60 s: nominal {plain * 1e3:.2f} mm, calibrated {fitted * 1e3:.3f} mm")
+    record_property("shadow_divergence_60s_m", {"nominal": plain, "calibrated": fitted})
     # the task's target: within 1 mm once calibrated; and the nominal twin well beyond it
     assert fitted < 1e-3 and plain > 5 * fitted

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers import EVENT_LINE, TWIN, WALL_KEYS, _last_json, _report, emulator, error_lines, read_rrd
+from helpers import EVENT_LINE, TWIN, WALL_KEYS, emulator, emulator_report, error_lines, last_json, read_rrd
 
 from hil import protocol as P
 from hil.session import EVENT, read_session
@@ -29,6 +29,7 @@ def _csv(path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
+@pytest.mark.realtime
 def test_each_event_is_a_line_as_it_happens_at_most_one_a_second_per_kind(tmp_path):
     # a watchdog of 15 ms against commands every 10 ms, with up to 50 ms of jitter on the
     # telemetry the commands answer: the robot trips and is re-armed many times a second,
@@ -61,6 +62,7 @@ def _events(link: dict, kind: str) -> list[dict]:
     return [e for e in link["events"] if e["kind"] == kind]
 
 
+@pytest.mark.realtime
 def test_a_robot_that_reboots_during_reconnect_goes_on_from_where_it_was(tmp_path, capsys):
     session, rrd, out = tmp_path / "s.twinsession", tmp_path / "h.rrd", tmp_path / "o"
     assert main(["hil", "circle", "--duration", "8", "--speed", "2", "--reboot-at", "3", "--reconnect", "5",
@@ -89,10 +91,11 @@ def test_a_robot_that_reboots_during_reconnect_goes_on_from_where_it_was(tmp_pat
     assert any(t.startswith("clock_jump: the robot's clock went back") for t in texts), texts
     # and replay does what the live host did
     assert main(["replay", str(session), "--json"]) == 0
-    again = json.loads(_last_json(capsys))
+    again = json.loads(last_json(capsys))
     assert {k: v for k, v in again.items() if k not in WALL_KEYS} == {k: v for k, v in m.items() if k not in WALL_KEYS}
 
 
+@pytest.mark.realtime
 def test_a_robot_that_reboots_without_reconnect_ends_the_run_with_one_line(tmp_path):
     r = subprocess.run([*TWIN, "hil", "circle", "--duration", "8", "--speed", "2", "--reboot-at", "2"],
                        capture_output=True, text=True, timeout=60)
@@ -101,6 +104,7 @@ def test_a_robot_that_reboots_without_reconnect_ends_the_run_with_one_line(tmp_p
     assert len(lines) == 1 and "no telemetry for 250 ms" in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("jump_s, words", [("100", "jumped by +100"), ("-1.5", "went back")])
 def test_a_robot_clock_that_jumps_is_an_event_and_the_run_goes_on(tmp_path, capsys, jump_s, words):
     out = tmp_path / "o"
@@ -120,7 +124,7 @@ def test_a_robot_clock_that_jumps_is_an_event_and_the_run_goes_on(tmp_path, caps
     # and tracking as though the clock had not jumped: where the sim ends (a centimetre, as
     # the HIL-against-sim test allows)
     assert main(["sim", "circle", "--duration", "6", "--json"]) == 0
-    sim = json.loads(_last_json(capsys))
+    sim = json.loads(last_json(capsys))
     assert abs(m["path_error_final_m"] - sim["path_error_final_m"]) < 0.01, (m["path_error_final_m"], sim)
 
 
@@ -173,5 +177,5 @@ def test_telemetry_nobody_reads_is_unread_not_an_overrun():
             still = still + 1 if n == last and n > 0 else 0
             last = n
             time.sleep(0.1)
-    rep = _report(emu)
+    rep = emulator_report(emu)
     assert rep["unread_while_no_host"] > 0 and rep["overruns"] == 0, rep

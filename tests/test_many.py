@@ -70,6 +70,7 @@ def _run_json(capsys, argv):
     return json.loads(out[out.index("{"):])
 
 
+@pytest.mark.slow
 def test_tune_beats_the_papers_gains_and_saves_a_runnable_file(tmp_path, capsys):
     saved = tmp_path / "tuned.toml"
     r = _run_json(capsys, ["tune", "hypotrochoid", "--duration", "30", "--budget", "12", "--json",
@@ -104,6 +105,7 @@ def test_sweep_is_reproducible_and_writes_its_table(tmp_path, capsys):
     assert c != a  # another seed, other samples
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                     reason="the ray extra is not installed (pip install '.[ray]'; CI installs it)")
 def test_sweep_on_a_local_ray_cluster_matches_the_local_backend(capsys):
@@ -152,6 +154,7 @@ def test_sweep_and_tune_tables_read_like_a_runs_summary(tmp_path, capsys):
     assert "abs(X2)" not in out and " mm" in out
 
 
+@pytest.mark.slow
 def test_sweep_shows_progress_on_a_terminal_only(tmp_path):
     import os
     import pty

@@ -75,17 +75,17 @@ def _steady_speed(robot, volts, *, in_air: bool, seconds: float = 3.0):
     return np.mean(speeds, axis=0), d
 
 
-def test_motor_turns_the_wheel_at_the_stated_speeds_at_12_volts():
+def test_motor_turns_the_wheel_at_the_stated_speeds_at_12_volts(record_property):
     robot = load_robot("scene")
     loaded, d = _steady_speed(robot, 12.0, in_air=False)
-    print(f"wheel speed at 12 V on the floor: {loaded}")
+    record_property("wheel_speed_12v_floor_rad_s", loaded)
     np.testing.assert_allclose(loaded, robot.numerics["wheel_speed_max_rad_s"], rtol=0.03)
     # the chassis goes at r * w: the tire rolls without visible slip
     v = float(np.hypot(*d.qvel[robot.chassis_dof : robot.chassis_dof + 2]))
     assert v == pytest.approx(robot.wheel_radius_m * loaded.mean(), rel=0.005)
     unloaded, _ = _steady_speed(robot, 12.0, in_air=True)
     no_load = float(robot.model.numeric("wheel_speed_no_load_rad_s").data[0])
-    print(f"wheel speed at 12 V in the air: {unloaded}")
+    record_property("wheel_speed_12v_air_rad_s", unloaded)
     np.testing.assert_allclose(unloaded, no_load, rtol=0.03)
 
 

@@ -9,9 +9,10 @@ from twin.scenario import load_scenario
 from twin.sim import Simulation
 
 
-def test_hypotrochoid_matches_the_paper(hypotrochoid):
+def test_hypotrochoid_matches_the_paper(hypotrochoid, record_property):
     m, log = hypotrochoid.metrics, hypotrochoid.log
-    print({k: m[k] for k in ("lateral_error_mean_last_20s_m", "lateral_error_final_m", "converged_at_s")})
+    for k in ("lateral_error_mean_last_20s_m", "lateral_error_final_m", "converged_at_s"):
+        record_property(k, m[k])
     assert m["duration_s"] == 150.0
     t, x2 = log["t"], np.abs(log["X2"])
     # the lateral error decays over the run
@@ -26,9 +27,10 @@ def test_hypotrochoid_matches_the_paper(hypotrochoid):
     assert m["max_wheel_speed_rad_s"] <= 9.9
 
 
-def test_lissajous_with_the_hand_on_the_right_wheel(lissajous):
+def test_lissajous_with_the_hand_on_the_right_wheel(lissajous, record_property):
     m = lissajous.metrics
-    print(m["converged_at_s"], m["disturbances"])
+    record_property("converged_at_s", m["converged_at_s"])
+    record_property("disturbances", m["disturbances"])
     assert m["converged_at_s"]["0.1"] is not None and m["converged_at_s"]["0.1"] <= 20.0
     (block,) = m["disturbances"]
     assert block["kind"] == "wheel_block" and block["start_s"] == 70.0
@@ -40,11 +42,11 @@ def test_lissajous_with_the_hand_on_the_right_wheel(lissajous):
     assert np.max(np.abs(log["wR_true"][held])) < 0.05
 
 
-def test_halving_the_physics_step_changes_the_result_by_under_ten_percent(hypotrochoid):
+def test_halving_the_physics_step_changes_the_result_by_under_ten_percent(hypotrochoid, record_property):
     fine = Simulation(load_scenario("hypotrochoid", ["timing.physics_timestep_s=0.0005"])).run()
     a = hypotrochoid.metrics["lateral_error_mean_last_20s_m"]
     b = fine.metrics["lateral_error_mean_last_20s_m"]
-    print(f"lateral error mean of last 20 s: {a * 1e3:.3f} mm at 1 ms, {b * 1e3:.3f} mm at 0.5 ms")
+    record_property("lateral_error_mean_last_20s_m", {"1 ms": a, "0.5 ms": b})
     assert abs(b - a) / a < 0.10
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import _parse_doc_examples
+from helpers import doc_examples
 
 from hil import protocol as P
 
@@ -137,7 +137,7 @@ def test_sequence_gaps_and_serial_number_order():
 
 
 def test_the_documents_own_examples_decode():
-    examples = _parse_doc_examples()
+    examples = doc_examples()
     names = {n for n, *_ in examples}
     assert names == {m.NAME for m in P.MESSAGES.values()}, "every message has an example"
     by_name = {m.NAME: m for m in P.MESSAGES.values()}

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import TWIN, _finish, _start_emulator, _wait_for_control, error_lines, needs_firmware, wait_until
+from helpers import TWIN, error_lines, finish_emulator, needs_firmware, start_emulator, wait_for_control, wait_until
 
 from hil import protocol as P
 from hil.session import EVENT, RX, read_session
@@ -24,7 +24,8 @@ def _json(out: str) -> dict:
     return json.loads(out[out.index("{"):])
 
 
-def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
+@pytest.mark.slow
+def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys, record_property):
     # --speed 5: a firmware tick is 1 ms of wall time; at 10 (0.5 ms) the host's answer to
     # a frame delayed by the 5 ms jitter lands ticks late often enough that one CI-style
     # run of the clean baseline and the faulty one could differ at their last instant
@@ -51,11 +52,13 @@ def test_soak_over_a_faulty_link_counts_every_fault_on_both_sides(capsys):
     faulted_in = [s for s in emu["dropped_in_seqs"] + emu["corrupted_in_seqs"] if s <= emu["rx_seq_last"]]
     assert emu["rx_seq_gaps"] == len(faulted_in) > 30
     assert emu["rx_crc_failures"] == emu["corrupted_in"]
-    print(f"\nsoak: robot->host {len(lost)} lost ({len(garbled)} garbled) injected, host counted {link['seq_gaps']} "
-          f"gaps and {link['resyncs']} rejected; host->robot {emu['dropped_in']} dropped + {emu['corrupted_in']} "
-          f"garbled injected, robot counted {emu['rx_seq_gaps']} gaps and {emu['rx_crc_failures']} rejected; "
-          f"lateral error mean last 20 s {faulty['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm "
-          f"(clean {clean['lateral_error_mean_last_20s_m'] * 1e3:.1f} mm)")
+    for name, value in (("robot_to_host_lost", len(lost)), ("robot_to_host_garbled", len(garbled)),
+                        ("host_seq_gaps", link["seq_gaps"]), ("host_rejected", link["resyncs"]),
+                        ("host_to_robot_dropped", emu["dropped_in"]), ("host_to_robot_garbled", emu["corrupted_in"]),
+                        ("robot_seq_gaps", emu["rx_seq_gaps"]), ("robot_rejected", emu["rx_crc_failures"]),
+                        ("lateral_error_mean_last_20s_m", {"faulty": faulty["lateral_error_mean_last_20s_m"],
+                                                           "clean": clean["lateral_error_mean_last_20s_m"]})):
+        record_property(name, value)
 
 
 def _detection_s(session: Path) -> tuple[float, str]:
@@ -74,27 +77,29 @@ FAULTS = [
 ]
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("name, emu_args, words", FAULTS, ids=[f[0] for f in FAULTS])
-def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, emu_args, words):
+def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, emu_args, words, record_property):
     session = tmp_path / "s.twinsession"
-    emu, port = _start_emulator("circle", "--speed", "2", *emu_args)
+    emu, port = start_emulator("circle", "--speed", "2", *emu_args)
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         if name == "killed":
-            _wait_for_control(session)
+            wait_for_control(session)
             emu.kill()
         _, err = host.communicate(timeout=30)
     finally:
         if host.poll() is None:
             host.kill()
-        _finish(emu)
+        finish_emulator(emu)
     assert host.returncode == 1, err
     lines = error_lines(err)  # a late frame before the fault may have its own line
     assert len(lines) == 1 and "Traceback" not in err and words in lines[0], err
     took, text = _detection_s(session)
     assert took <= 1.0, (name, took)
-    print(f"\nfault '{name}': detected {took * 1e3:.0f} ms after the last frame: {text}")
+    record_property("detected_after_last_frame_s", took)
+    record_property("line", text)
     # the session replays everything up to the fault
     r = subprocess.run([*TWIN, "replay", str(session), "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
@@ -105,15 +110,16 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
     assert any(f is not None and isinstance(f.message, P.Telemetry) for f in tel)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("firmware", ["dspic", "c"])
 def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, firmware):
     needs_firmware(firmware)
     session = tmp_path / "s.twinsession"
-    emu, port = _start_emulator("circle", "--speed", "1", "--firmware", firmware)
+    emu, port = start_emulator("circle", "--speed", "1", "--firmware", firmware)
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait_for_control(session)
+        wait_for_control(session)
         host.send_signal(signal.SIGSTOP)  # the host hangs: no more commands
         time.sleep(0.6)  # the hang itself, past the 200 ms watchdog: a duration under test
         host.kill()
@@ -121,7 +127,7 @@ def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, fir
     finally:
         if host.poll() is None:
             host.kill()
-        _, err = _finish(emu)
+        _, err = finish_emulator(emu)
     lines = [ln for ln in err.splitlines() if "watchdog" in ln]
     assert lines, err
     # "emulator: t=3.215 s watchdog: motors stopped, last valid command at 3.010 s"
@@ -132,21 +138,22 @@ def test_a_silent_host_trips_the_robots_watchdog_within_its_period(tmp_path, fir
     assert 200 <= round((t_stop - t_last) * 1e3) <= 205, lines[0]
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interrupting_a_hil_run_commands_the_robot_to_zero_first(tmp_path, sig, code):
     session = tmp_path / "s.twinsession"
-    emu, port = _start_emulator("circle", "--speed", "1")
+    emu, port = start_emulator("circle", "--speed", "1")
     host = subprocess.Popen([*TWIN, "hil", "circle", "--duration", "30", "--port", port, "--record", str(session),
                              "--out", str(tmp_path / "o")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_control(session)
+        wait_for_control(session)
         host.send_signal(sig)
         _, err = host.communicate(timeout=15)
         time.sleep(0.5)  # longer than the watchdog: had the host not stopped it, it would trip
     finally:
         if host.poll() is None:
             host.kill()
-        _, emu_err = _finish(emu)
+        _, emu_err = finish_emulator(emu)
     assert host.returncode == code, err
     assert len(error_lines(err)) == 1
     assert "disarmed by the host" in emu_err and "watchdog" not in emu_err, emu_err

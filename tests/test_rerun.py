@@ -204,8 +204,8 @@ def test_connect_to_nothing_fails_with_one_line(tmp_path):
     (["--rrd", "x.rrd", "--display-rate", "0"], "--display-rate"),
     (["--serve", "--web-port", "70000"], "--web-port"),
 ])
-def test_bad_sink_arguments_fail_before_the_run(tmp_path, capsys, args, words):
-    os.chdir(tmp_path)
+def test_bad_sink_arguments_fail_before_the_run(tmp_path, capsys, monkeypatch, args, words):
+    monkeypatch.chdir(tmp_path)  # restored after: later tests' subprocesses run from the checkout
     assert main(["sim", "circle", "--duration", "1", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
@@ -225,15 +225,19 @@ def _rerun_server(port: int, save: Path) -> subprocess.Popen:
     env = dict(os.environ, RERUN_APP_ONLY="true")
     proc = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--serve-grpc", "--port", str(port),
                              "--save", str(save)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
+    def listening() -> bool:
         try:
             socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            return proc
         except OSError:
-            time.sleep(0.1)
-    proc.kill()
-    raise AssertionError("the Rerun gRPC server did not start")
+            return False
+        return True
+
+    try:
+        wait_until(listening, "the Rerun gRPC server listening", timeout_s=20, every_s=0.1)
+    except AssertionError:
+        proc.kill()
+        raise
+    return proc
 
 
 def test_connect_streams_to_a_running_server(tmp_path):
@@ -242,11 +246,10 @@ def test_connect_streams_to_a_running_server(tmp_path):
     server = _rerun_server(port, received)
     try:
         assert main(["sim", "circle", "--duration", "4", "--connect", str(port)]) == 0
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:  # the server writes what it receives as it arrives
-            if received.exists() and received.stat().st_size > 100_000:
-                break
-            time.sleep(0.2)
+        # the server writes what it receives as it arrives; past the deadline this fails
+        # rather than go on to read a file it never finished
+        wait_until(lambda: received.exists() and received.stat().st_size > 100_000,
+                   "the server's file holding the recording", timeout_s=10, every_s=0.2)
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(timeout=10)
@@ -317,6 +320,7 @@ def test_a_failed_run_leaves_a_partial_recording_not_a_complete_one(tmp_path, ca
     assert 2.5 < t[-1] <= 3.01
 
 
+@pytest.mark.slow
 def test_paper_writes_a_recording_and_a_figure_of_each_experiment(tmp_path, capsys):
     from rerun.chunk import RrdReader
 

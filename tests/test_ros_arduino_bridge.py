@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 import serial
-from helpers import emulator, needs_socat
+from helpers import emulator, needs_socat, wait_until
 
 from hil.ros_arduino_bridge import BadReply, InvalidCommand, RabClient, ReplyTimeout
 from twin.firmwares import model_config
@@ -226,10 +226,7 @@ def socat_pair(tmp_path):
     proc = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 5.0
-        while not (a.exists() and b.exists()):
-            assert time.monotonic() < deadline, "socat made no pty pair"
-            time.sleep(0.02)
+        wait_until(lambda: a.exists() and b.exists(), "socat's pty pair", timeout_s=5, every_s=0.02)
         yield str(a), str(b)
     finally:
         proc.terminate()
@@ -281,12 +278,13 @@ def _in_process_speeds(ticks, cpr: int, period_s: float) -> tuple[float, float]:
     for j in range(round(4.0 / period_s)):
         t = j * period_s
         fw.set_speeds_ticks(*ticks, now_s=t)
-        plant.advance(t, per)
+        plant.advance_ticks(per)
         at[j + 1] = tuple(fw.counts)
     a, b = at[round(2.0 / period_s)], at[round(4.0 / period_s)]
     return (b[0] - a[0]) / 2.0 * 0.033, (b[1] - a[1]) / 2.0 * 0.033
 
 
+@pytest.mark.realtime
 @needs_socat
 def test_diffdrive_arduino_drives_the_emulator_over_socat(tmp_path):
     with (socat_pair(tmp_path) as (board, host),

@@ -15,7 +15,7 @@ import tty
 from pathlib import Path
 
 import pytest
-from helpers import TWIN, WALL_KEYS, _last_json, emulator, error_lines
+from helpers import TWIN, WALL_KEYS, emulator, error_lines, last_json
 
 from twin.cli import main
 
@@ -144,6 +144,7 @@ def silent_pty():
         os.close(slave)
 
 
+@pytest.mark.realtime
 def test_our_host_against_rosarduinobridge_names_the_dialect():
     with emulator("circle", firmware="ros_arduino_bridge") as emu:
         r = subprocess.run([*TWIN, "hil", "circle", "--port", emu.port, "--duration", "2"], capture_output=True,
@@ -152,6 +153,7 @@ def test_our_host_against_rosarduinobridge_names_the_dialect():
     assert "add --firmware ros_arduino_bridge" in _one_line(r.stderr)
 
 
+@pytest.mark.realtime
 def test_the_rosarduinobridge_host_against_ours_names_the_dialect():
     with emulator("circle") as emu:
         r = subprocess.run([*TWIN, "hil", "circle", "--port", emu.port, "--duration", "2", "--firmware",
@@ -160,6 +162,7 @@ def test_the_rosarduinobridge_host_against_ours_names_the_dialect():
     assert "leave out --firmware ros_arduino_bridge" in _one_line(r.stderr)
 
 
+@pytest.mark.realtime
 def test_a_silent_port_is_tried_at_every_baud(silent_pty):
     r = subprocess.run([*TWIN, "hil", "circle", "--port", silent_pty, "--duration", "2"], capture_output=True,
                        text=True, timeout=60)
@@ -249,10 +252,10 @@ def test_rab_replay_takes_the_speed_of_its_session(tmp_path, capsys):
     session = tmp_path / "s.twinsession"
     assert main(["hil", "line", "--firmware", "ros_arduino_bridge", "--speed", "5", "--duration", "3",
                  "--record", str(session), "--json"]) == 0
-    live = json.loads(_last_json(capsys))
+    live = json.loads(last_json(capsys))
     assert live["duration_s"] == pytest.approx(3.0, abs=0.1)  # robot time: 3 s, not 3 / 5
     assert main(["replay", str(session), "--json"]) == 0
-    replayed = json.loads(_last_json(capsys))
+    replayed = json.loads(last_json(capsys))
     assert {k: v for k, v in replayed.items() if k not in WALL_KEYS} == \
         {k: v for k, v in live.items() if k not in WALL_KEYS}
 
