@@ -146,9 +146,8 @@ def _sim(duration_s: float | None, *, rrd: Path | None) -> Any:
 def time_loops(duration_s: float | None, reps: int) -> tuple[dict[str, list[float]], dict[str, Any]]:
     """raw, replay, sim and sim+rrd timed in rounds, one run of each a round, after a
     warm-up round: a slow spell of the machine (another tenant of a shared host) then
-    falls on the four alike, not on one figure's block. Timed one block after another,
-    one bench run measured raw at 1.285 s [1.135, 1.337] while replay, the same physics
-    plus Python, took 1.072 s."""
+    falls on the four alike, not on one figure's block (timed one block after another,
+    raw could come out slower than replay, the same physics plus Python)."""
     with tempfile.TemporaryDirectory() as tmp:
         raw, info = _raw(duration_s)
         runs = {"raw": raw, "replay": _replay(duration_s), "sim": _sim(duration_s, rrd=None),

@@ -160,7 +160,8 @@ def register(sub) -> None:
     h.set_defaults(func=cmd_hil)
 
     b = sub.add_parser("bench", help="measure the loops against MuJoCo's own stepping, on this machine")
-    b.add_argument("--quick", action="store_true", help="a short smoke run: 10 s simulated, 2 s of HIL, no calibration and no long-run memory")
+    b.add_argument("--quick", action="store_true",
+                   help="a short smoke run: 10 s simulated, 2 s of HIL, no calibration and no long-run memory")
     b.add_argument("--json", action="store_true", help="print every figure as JSON")
     b.add_argument("--out", metavar="FILE", help="also write the JSON figures to FILE")
     b.add_argument("--check", action="store_true", help="exit 1 when a figure misses its target")

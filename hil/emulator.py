@@ -260,7 +260,7 @@ class Emulator:
             self._service_port(t)
             if self._stop:
                 break
-            self.plant.tick(t)
+            self.plant.tick()
             self._log_transitions(t)
             self._robot_faults(t)
             if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:

@@ -301,7 +301,7 @@ class HostCore:
             if self.shadow is not None:
                 c = self.shadow.firmware.counts
                 self._count0 = (float(count_delta(c[0], smp.counts_left)), float(count_delta(c[1], smp.counts_right)))
-        elif not self._clock_ok(smp, host_time_s):
+        elif not self._rebase_clock(smp, host_time_s):
             return self.FINISHED
         self._across_gap = False
         self._last_host_s = host_time_s
@@ -339,7 +339,7 @@ class HostCore:
         run.let_go_behind()  # a long session's rows leave RAM behind it (twin.record.RAM_ROWS)
         return rec.wL_cmd, rec.wR_cmd
 
-    def _clock_ok(self, smp: RobotSample, host_time_s: float) -> bool:
+    def _rebase_clock(self, smp: RobotSample, host_time_s: float) -> bool:
         """Whether the robot's clock runs on from the last frame; if it does not (it went
         back, as after a reboot, or jumped), the reference time goes on from where it was
         and the jump is noted in `clock_events`. False when that cannot be done: the clock

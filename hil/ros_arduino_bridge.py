@@ -152,7 +152,7 @@ class RabEmulator:
                 self.t = t = k * dt
                 if opt.duration_s is not None and t >= opt.duration_s:
                     break
-                self.plant.tick(t)
+                self.plant.tick()
                 self._console()
                 k += 1
             self._wait(start + k * wall_dt)

@@ -793,7 +793,7 @@ def record(profile: Callable[[float], tuple[float, float]], duration_s: float, *
     for j in range(n):
         if j % n_cmd == 0:
             fw.command(*profile(float(t[j])), now_s=float(t[j]))
-        plant.tick(float(t[j]))
+        plant.tick()
         counts[j] = fw.counts
         duty[j] = fw.duty if fw.armed else (0.0, 0.0)
         sp[j] = fw.setpoint_rad_s
@@ -828,7 +828,7 @@ def closed_loop_check(model: str | Path, rec: Recording) -> Check:
     for j in range(n):
         tt = float(rec.time_s[j])
         fw.command(*rec.setpoint_rad_s[j], now_s=tt)
-        plant.tick(tt)
+        plant.tick()
         counts[j] = fw.counts
     d = (counts - counts[0]) - (rec.counts - rec.counts[0])
     k = 2.0 * math.pi / rec.encoder_cpr / rec.period_s

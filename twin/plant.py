@@ -134,9 +134,9 @@ class Plant:
         unknown = set(params) - set(MODEL_PARAMS)
         if unknown:
             raise ValueError(f"unknown model parameter {sorted(unknown)[0]!r}; known: {', '.join(MODEL_PARAMS)}")
-        # the shared pool of MjData (not persistent=True): measured on a quiet machine, one
-        # MjData per robot stepped the 64-robot hypotrochoid 2-3 % slower (twin bench's batch,
-        # 0.80 against 0.82 of mujoco.batch alone)
+        # the shared pool of MjData (not persistent=True): one MjData per robot stepped the
+        # 64-robot batch slower on a quiet machine (twin bench's batch_over_raw; the figures
+        # are in the commit that chose this)
         b = mujoco.batch.Batch(base, nsim=n, nthread=max(1, min(nthread, n)))
         mass = params.get("chassis_mass_kg")
         if mass is not None and not np.all(mass == base.body_mass[r.chassis_body]):
@@ -202,12 +202,13 @@ class Plant:
 
     # -- stepping -------------------------------------------------------------------------
 
-    def tick(self, tt: float | None = None) -> None:
-        """One firmware period from a tick boundary. Raises SimulationDiverged."""
+    def tick(self) -> None:
+        """One firmware period from a tick boundary, on the plant's own clock (its step
+        count). Raises SimulationDiverged."""
         self.advance_steps(self.steps_per_tick)
 
-    def advance(self, t: float, n: int) -> None:
-        """n firmware periods (the time t is the plant's own: kept for callers' clarity)."""
+    def advance_ticks(self, n: int) -> None:
+        """n firmware periods from a tick boundary, on the plant's own clock."""
         self.advance_steps(n * self.steps_per_tick)
 
     def advance_steps(self, n_steps: int) -> None:

@@ -4,7 +4,7 @@
     result = sim.run()
     result.log["X2"], result.metrics["lateral_error_final_m"]
 
-Three clocks (DESIGN.md, Timing), each a whole number of physics steps (the MJCF's
+Three clocks (docs/architecture.md, "The three clocks"), each a whole number of physics steps (the MJCF's
 `<option timestep>`): the firmware tick and the control period, checked when the run's
 configuration is resolved (`twin.config.resolve`). Per control period: the host reads
 the counts its firmware reports (`host_driver().counts`), the plant's readings make an

@@ -205,7 +205,7 @@ void fw_reset(fw_state_t *fw) {
     fw->saturated[0] = fw->saturated[1] = 0;
 }
 
-/* controllers/pid.py _pid_step_float: the same operations in the same order, in f32 */
+/* controllers/pid.py's pid_step_float: the same operations in the same order, in f32 */
 static float pid_step(const fw_config_t *c, float dt, fw_pid_t *st, float error) {
     float d, i_next, pd, hi, lo, integral, u;
     if (c->kd > 0.0f) {

@@ -40,8 +40,8 @@ typedef struct {
 typedef void (*tw_tick_fn)(void *fw, int64_t cl, int64_t cr, double now_s, double *duty_l, double *duty_r);
 
 /* the plant's numbers the tick reads, and what it runs on: twin/kernel.py's PlantState. The
- * pointers travel in the struct, so that a call from Python converts two arguments, not six
- * (0.14 us against 0.56 us a call, 15 000 calls a run) */
+ * pointers travel in the struct, so that a call from Python converts two arguments, not six:
+ * the call is made once a control period */
 typedef struct {
   const mjModel *m;
   mjData *d;

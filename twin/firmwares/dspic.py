@@ -85,9 +85,8 @@ class DsPicConfig:
 class _PyState:
     """`DsPicState`'s fields as Python values: a firmware's one-robot state until a
     compiled plant asks for it (`DsPicFirmware.kernel_state`), and for good where none
-    runs (no C compiler, `TWIN_KERNEL=python`). A slot or list read costs the Python tick
-    a third of a ctypes field read: `twin sim` on Python alone took 1.478 s on the ctypes
-    state, against 1.387 s before it."""
+    runs (no C compiler, `TWIN_KERNEL=python`): the Python tick reads a slot or a list
+    for a third of what a ctypes field read costs it."""
 
     __slots__ = tuple(name for name, _ in DsPicState._fields_)
 
