@@ -18,7 +18,10 @@ u = kp e + I + D, with
 - D = kd de/dt through a first-order filter of time constant kd / (kp N), N = 10
   (backward Euler), only when kd > 0: a raw difference of quantized encoder speeds is
   all noise.
-Floats for one wheel, arrays for many: the arithmetic is the same.
+One wheel or many (arrays), in the precision of the inputs: the firmware passes float32
+(`numpy.float32` scalars, float32 arrays, gains as float32), and every operation is then
+rounded to float32 as the C firmware's are, in the same order (firmware/core/fw.c's
+pid_step, held to this one bit for bit by tests/test_firmware_c.py).
 """
 
 from __future__ import annotations
@@ -29,7 +32,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ._ops import clip, is_scalar
-from ._ops import new_tuple as _new
 
 
 @dataclass(frozen=True)
@@ -63,8 +65,6 @@ class PIDState(NamedTuple):
 
 def pid_step(error, state: PIDState, p: PIDParams):
     """One PID update. Returns (u, new_state); u is saturated to [u_min, u_max]."""
-    if type(error) is float:
-        return pid_step_float(error, state, p)
     if np.any(p.kd > 0.0):
         tf = p.kd / (np.maximum(p.kp, 1e-12) * p.derivative_filter_n)
         d = (tf * state.derivative + p.kd * (error - state.prev_error)) / (tf + p.dt_s)
@@ -89,27 +89,3 @@ def pid_step(error, state: PIDState, p: PIDParams):
                             np.where(down, np.maximum(i_next, np.minimum(state.integral, lo)), i_next))
     u = clip(p.kp * error + integral + d, p.u_min, p.u_max)
     return u, PIDState(integral, d, error)
-
-
-def pid_step_float(error: float, state: PIDState, p: PIDParams) -> tuple[float, PIDState]:
-    """pid_step for one wheel: the same operations in the same order (so the same
-    result to the last bit), without the scalar-or-array dispatch. The firmware runs it
-    twice a tick, 60 000 times a 150 s run."""
-    integral0, deriv0, prev = state
-    if p.kd > 0.0:
-        tf = p.kd / (max(p.kp, 1e-12) * p.derivative_filter_n)
-        d = (tf * deriv0 + p.kd * (error - prev)) / (tf + p.dt_s)
-    else:
-        d = 0.0 * error
-    i_next = integral0 + p.ki * error * p.dt_s
-    pd = p.kp * error + d
-    hi, lo = p.u_max - pd, p.u_min - pd
-    if error > 0 and i_next > hi:
-        integral = min(i_next, max(integral0, hi))
-    elif error < 0 and i_next < lo:
-        integral = max(i_next, min(integral0, lo))
-    else:
-        integral = i_next
-    u = p.kp * error + integral + d
-    u = p.u_min if u < p.u_min else p.u_max if u > p.u_max else u
-    return u, _new(PIDState, (integral, d, error))

@@ -162,6 +162,7 @@ class CFirmware:
         self._dl, self._dr = ctypes.c_float(), ctypes.c_float()
         self._pdl, self._pdr = ctypes.byref(self._dl), ctypes.byref(self._dr)
         self._tx = (ctypes.c_uint8 * 4096)()
+        self._measured, self._duty = [0.0, 0.0], [0.0, 0.0]
 
     # the firmware plug-in interface (twin.firmwares) ------------------------------------
 
@@ -177,6 +178,7 @@ class CFirmware:
 
     def reset(self) -> None:
         self._lib.fw_reset(self._st)
+        self._refresh()
 
     def set_gains(self, kp: float, ki: float, kd: float) -> None:
         """New gains from the next tick; raises ValueError for gains not finite or < 0."""
@@ -188,18 +190,29 @@ class CFirmware:
     def command(self, w_left: float, w_right: float, *, now_s: float, arm: bool = True, enable: bool = True) -> None:
         flags = (ENABLE if enable else 0) | (ARM if arm else 0)
         self._lib.fw_command(self._st, w_left, w_right, flags, _us(now_s))
+        if not enable:
+            self._refresh()  # a stop zeroes the duty at once
 
     def tick(self, counts_left: int, counts_right: int, *, now_s: float) -> tuple[float, float]:
         self._lib.fw_tick(self._st, _i32(counts_left), _i32(counts_right), _us(now_s), self._pdl, self._pdr)
+        self._refresh()
         return self._dl.value, self._dr.value
 
     @property
     def measured_rad_s(self) -> list[float]:
-        return [self._lib.fw_measured(self._st, 0), self._lib.fw_measured(self._st, 1)]
+        """A live two-element view, as the plug-in interface has it (the sim binds it once):
+        refreshed by every call that changes it."""
+        return self._measured
 
     @property
     def duty(self) -> list[float]:
-        return [self._lib.fw_duty(self._st, 0), self._lib.fw_duty(self._st, 1)]
+        """A live two-element view, as `measured_rad_s`."""
+        return self._duty
+
+    def _refresh(self) -> None:
+        lib, st, m, d = self._lib, self._st, self._measured, self._duty
+        m[0], m[1] = lib.fw_measured(st, 0), lib.fw_measured(st, 1)
+        d[0], d[1] = lib.fw_duty(st, 0), lib.fw_duty(st, 1)
 
     @property
     def setpoint_rad_s(self) -> list[float]:
@@ -240,7 +253,10 @@ class CFirmware:
     def receive(self, data: bytes, now_s: float) -> int:
         """Bytes from the host, any chunking; returns the frames accepted. Answers (INFO,
         GAINS_ACK, PONG) wait in the transmit buffer."""
-        return int(self._lib.fw_rx_bytes(self._st, bytes(data), len(data), _us(now_s)))
+        n = int(self._lib.fw_rx_bytes(self._st, bytes(data), len(data), _us(now_s)))
+        if n:
+            self._refresh()  # a COMMAND without ENABLE zeroes the duty at once
+        return n
 
     def transmit(self) -> bytes:
         """Every byte the firmware has queued for the UART (whole frames), oldest first."""

@@ -220,86 +220,104 @@ def _drive(fws, n_ticks: int, seed: int, *, kd: float = 0.0):
     return out, sat
 
 
-def test_duties_equal_the_python_firmwares_to_f32_rounding(record_property):
-    """Tolerance: the C core rounds each operation to f32 (2^-24 relative), the Python
-    to f64. The integral carries its rounding from tick to tick, at most half an f32 ulp
-    of a value under 2 (2^-23) a tick; the other terms are rounded afresh each tick (a
-    few 2^-23). So after n ticks |duty_C - duty_py| <= (n + 4) 2^-23, a worst case; the
-    typical difference (a random walk) is far smaller, and is recorded."""
+def test_duties_equal_the_python_firmwares_to_the_bit():
+    """The Python firmware is the C core's float32 arithmetic (controllers.pid.pid_step on
+    float32, the same operations in the same order): the same duty every tick, and the same
+    saturation flags, through saturation, reversals, the clamp and a blocked wheel."""
     for kd in (0.0, 0.002):
         cfg = model_config(kd=kd)
         out, sat = _drive([DsPicFirmware(cfg), CFirmware(cfg)], 4000, seed=3, kd=kd)
-        diff = np.abs(out[:, 0] - out[:, 1])
-        n = np.arange(1, len(out) + 1)[:, None]
-        bound = (n + 4) * 2.0**-23
-        assert np.all(diff <= bound), (kd, np.argmax(np.max(diff - bound, axis=1)))
+        assert np.array_equal(out[:, 0], out[:, 1]), (kd, np.argmax(np.any(out[:, 0] != out[:, 1], axis=1)))
         saturating = np.abs(out[:, 0]) >= 1.0
         assert saturating.sum() > 100 and (~saturating).sum() > 100  # both regimes visited
-        clear = np.abs(np.abs(out[:, 0]) - 1.0) > 1e-4  # away from the limit, the flags agree
-        assert np.array_equal(sat[:, 0][clear], sat[:, 1][clear])
-        record_property(f"kd={kd}_max_duty_diff", float(diff.max()))
-        record_property(f"kd={kd}_median_duty_diff", float(np.median(diff)))
+        assert np.array_equal(sat[:, 0], sat[:, 1])
 
 
-class _F32Firmware:
-    """twin/firmwares/dspic.py + controllers/pid.py's arithmetic in numpy float32: the C core's
-    claimed operations and order. Only what this test drives: armed, no watchdog trip."""
+@pytest.mark.parametrize("scenario", ["hypotrochoid", pytest.param("lissajous", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kernel", ["compiled", "python"])
+def test_twin_sim_on_the_c_firmware_is_the_dspic_run_to_the_bit(scenario, kernel):
+    """`--set firmware.kind=c` (firmware/core/fw.c through ctypes) and the dspic firmware
+    (its Python tick, or the compiled plant's) give the same run, every logged column to
+    the bit: the twin runs the arithmetic a robot is flashed with, on either path. The
+    Lissajous carries its blocked wheel (Python's tick while the hand holds it)."""
+    from twin.scenario import load_scenario
+    from twin.sim import Simulation
 
-    def __init__(self, cfg) -> None:
-        self.kp, self.ki, self.kd = F32(cfg.kp), F32(cfg.ki), F32(cfg.kd)
-        self.dt = F32(1.0) / F32(cfg.rate_hz)
-        self.k = F32(6.28318530717958647692) / F32(cfg.encoder_cpr) * F32(cfg.rate_hz)
-        self.sp = [F32(0), F32(0)]
-        self.meas = [F32(0), F32(0)]
-        self.st = [(F32(0), F32(0), F32(0))] * 2
-        self.prev = None
-        self.saturated = [False, False]
-
-    def command(self, wl, wr, *, now_s):
-        self.sp = [F32(wl), F32(wr)]
-
-    def _pid(self, e, st):
-        i0, d0, pe = st
-        if self.kd > 0:
-            tf = self.kd / (max(self.kp, F32(1e-12)) * F32(10.0))
-            d = (tf * d0 + self.kd * (e - pe)) / (tf + self.dt)
-        else:
-            d = F32(0.0) * e
-        i_next = i0 + self.ki * e * self.dt
-        pd = self.kp * e + d
-        hi, lo = F32(1.0) - pd, F32(-1.0) - pd
-        if e > 0 and i_next > hi:
-            integ = min(i_next, max(i0, hi))
-        elif e < 0 and i_next < lo:
-            integ = max(i_next, min(i0, lo))
-        else:
-            integ = i_next
-        u = self.kp * e + integ + d
-        u = F32(-1.0) if u < -1 else F32(1.0) if u > 1 else u
-        return u, (integ, d, e)
-
-    def tick(self, cl, cr, *, now_s):
-        if self.prev is None:
-            self.prev = [cl, cr]
-        else:
-            self.meas = [F32(cl - self.prev[0]) * self.k, F32(cr - self.prev[1]) * self.k]
-            self.prev = [cl, cr]
-        out = []
-        for i in range(2):
-            u, self.st[i] = self._pid(self.sp[i] - self.meas[i], self.st[i])
-            out.append(float(u))
-        self.saturated = [abs(u) >= 1.0 for u in out]
-        return tuple(out)
+    runs = []
+    for kind in ("dspic", "c"):
+        sim = Simulation(load_scenario(scenario, ["duration_s=75.0" if scenario == "lissajous" else "duration_s=20.0",
+                                                  f'firmware.kind="{kind}"']))
+        assert sim.firmware.kind == kind
+        if kernel == "python":
+            sim.plant.use_kernel(False)
+        runs.append(sim.run())
+    a, b = runs
+    for col in a.log:
+        assert np.array_equal(a.log[col][: a.record.rows], b.log[col][: b.record.rows], equal_nan=True), col
 
 
-def test_duties_are_bit_for_bit_the_python_arithmetic_done_in_f32():
-    for kd in (0.0, 0.002):
-        cfg = model_config(kd=kd)
-        c = CFirmware(cfg)
-        c.command(0.0, 0.0, now_s=0.0)  # armed from the start, as _F32Firmware is
-        o = _F32Firmware(cfg)
-        out, _ = _drive([c, o], 3000, seed=4, kd=kd)
-        assert np.array_equal(out[:, 0], out[:, 1]), np.argmax(np.any(out[:, 0] != out[:, 1], axis=1))
+def _state(fw) -> tuple:
+    """Everything of one robot's firmware state both firmwares expose, as plain numbers."""
+    pid = [tuple(float(x) for x in fw.pid_state(i)) for i in (0, 1)] if hasattr(fw, "pid_state") else \
+        [tuple(float(x) for x in s) for s in fw.pid_states]
+    return (tuple(fw.counts), tuple(fw.measured_rad_s), tuple(fw.duty), tuple(fw.setpoint_rad_s),
+            tuple(bool(x) for x in fw.saturated), bool(fw.armed), bool(fw.watchdog_tripped), fw.last_command_s,
+            *pid)
+
+
+def test_the_python_firmware_is_the_c_core_struct_for_struct_over_random_ticks(record_property):
+    """20 000 random ticks into both, each compared whole after every tick: random counts
+    (a step of up to a wheel's top speed, now and then a jump), setpoints from the wire's
+    float32 range and beyond the PID's reach, commands with and without ARM and ENABLE at
+    random instants, silences past the watchdog, new gains (kd > 0 among them). Every
+    branch of the tick is counted, and each must be visited."""
+    rng = np.random.default_rng(11)
+    cfg = model_config()
+    py, c = DsPicFirmware(cfg), CFirmware(cfg)
+    counts = np.zeros(2, dtype=np.int64)
+    t_us = 0
+    seen = dict.fromkeys(("trip", "disarm", "arm", "sat_hi", "sat_lo", "clamp_hi", "clamp_lo", "kd", "armed_tick",
+                          "unarmed_tick"), 0)
+    for k in range(20_000):
+        t_us += 5000
+        now = t_us * 1e-6
+        r = rng.random()
+        if r < 0.15 or k < 3:
+            arm, enable = bool(rng.random() < 0.7), bool(rng.random() < 0.93)
+            sp = [float(F32(x)) for x in rng.normal(0, 6, 2) * (5 if rng.random() < 0.1 else 1)]
+            at = now - float(rng.integers(0, 5000)) * 1e-6  # between ticks, as a frame lands
+            was = py.armed
+            for fw in (py, c):
+                fw.command(sp[0], sp[1], now_s=at, arm=arm, enable=enable)
+            seen["arm"] += (not was) and py.armed
+            seen["disarm"] += was and not py.armed
+        elif r < 0.16:
+            gains = [float(F32(x)) for x in (rng.uniform(0, 0.05), rng.uniform(0, 0.5), rng.choice([0.0, 0.003]))]
+            seen["kd"] += gains[2] > 0
+            for fw in (py, c):
+                fw.set_gains(*gains)
+        elif r < 0.17:
+            t_us += int(rng.integers(150_000, 400_000))  # a silence: the watchdog's case
+            now = t_us * 1e-6
+        step = rng.normal(0, 30, 2) if rng.random() < 0.98 else rng.normal(0, 3000, 2)
+        counts += np.round(step).astype(np.int64)
+        before = py.armed
+        integ = [s.integral for s in py.pid_states]
+        for fw in (py, c):
+            fw.tick(int(counts[0]), int(counts[1]), now_s=now)
+        seen["trip"] += before and py.watchdog_tripped and not py.armed
+        seen["armed_tick"] += py.armed
+        seen["unarmed_tick"] += not py.armed
+        seen["sat_hi"] += max(py.duty) >= 1.0
+        seen["sat_lo"] += min(py.duty) <= -1.0
+        after = [s.integral for s in py.pid_states]
+        for i in (0, 1):  # the clamp held the integral while the duty sat at a limit
+            seen["clamp_hi"] += py.armed and py.duty[i] >= 1.0 and after[i] <= integ[i]
+            seen["clamp_lo"] += py.armed and py.duty[i] <= -1.0 and after[i] >= integ[i]
+        a, b = _state(py), _state(c)
+        assert a == b, (k, a, b)
+    record_property("branches_visited", seen)
+    assert all(v > 0 for v in seen.values()), seen
 
 
 # -- the watchdog and the ARM latch, tick by tick against the Python firmware ----------------

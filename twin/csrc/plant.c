@@ -6,8 +6,9 @@
  * `Plant._advance_float`: 2 firmware ticks and 10 physics steps per call in `twin sim`'s
  * hypotrochoid, each of which costs the Python loop 4 to 5 us of interpreter work.
  *
- * Every operation here is the Python path's, in the same order, in IEEE double precision
- * (built with -ffp-contract=off, so no fused multiply-add rounds differently): a run on this
+ * Every operation here is the Python path's, in the same order and precision (the plant's in
+ * IEEE double, the firmware's in float32 as firmware/core/fw.c computes it; built with
+ * -ffp-contract=off, so no fused multiply-add rounds differently): a run on this
  * path equals the Python path's to the last bit, which tests/test_kernel.py holds for every
  * built-in scenario. Where the Python path does something this file does not (a disturbance
  * acting, encoder noise drawn from numpy's generator), Python keeps the tick: the caller
@@ -17,7 +18,8 @@
  *
  * The firmware is a plug-in here too: tw_advance calls the tick through a pointer, with the
  * firmware's own state struct; tw_dspic_tick is the paper's firmware
- * (twin/firmwares/dspic.py, `_tick_float` and `controllers.pid.pid_step_float`).
+ * (twin/firmwares/dspic.py's `_tick_float` and `controllers.pid.pid_step`), in float32 as
+ * firmware/core/fw.c runs it.
  */
 #include <math.h>
 #include <stddef.h>
@@ -79,30 +81,32 @@ const tw_field tw_plant_fields[] = {
     OFF(tw_plant, act_l), OFF(tw_plant, act_r), OFF(tw_plant, open_circuit), OFF(tw_plant, pad_), {NULL, 0}};
 
 /* Python's max(a, b) and min(a, b): the first argument unless the second is strictly beyond */
-static double py_max(double a, double b) { return b > a ? b : a; }
-static double py_min(double a, double b) { return b < a ? b : a; }
+static float py_max(float a, float b) { return b > a ? b : a; }
+static float py_min(float a, float b) { return b < a ? b : a; }
 
-/* controllers.pid.pid_step_float, one wheel */
-static double pid(const tw_dspic *f, double error, double *integ, double *deriv, double *perr) {
-  double d;
-  if (f->kd > 0.0) {
-    double tf = f->kd / (py_max(f->kp, 1e-12) * f->nfilt);
-    d = (tf * *deriv + f->kd * (error - *perr)) / (tf + f->dt);
+/* controllers.pid.pid_step, one wheel, in float32 as the firmware runs it (firmware/core/fw.c's
+ * pid_step): the struct's doubles hold float32 values, cast back exactly */
+static float pid(const tw_dspic *f, float error, double *integ, double *deriv, double *perr) {
+  float kp = (float)f->kp, ki = (float)f->ki, kd = (float)f->kd, dt = (float)f->dt;
+  float umin = (float)f->umin, umax = (float)f->umax, d;
+  if (kd > 0.0f) {
+    float tf = kd / (py_max(kp, 1e-12f) * (float)f->nfilt);
+    d = (tf * (float)*deriv + kd * (error - (float)*perr)) / (tf + dt);
   } else {
-    d = 0.0 * error;
+    d = 0.0f * error;
   }
-  double integral0 = *integ;
-  double i_next = integral0 + f->ki * error * f->dt;
-  double pd = f->kp * error + d;
-  double hi = f->umax - pd, lo = f->umin - pd, integral;
+  float integral0 = (float)*integ;
+  float i_next = integral0 + ki * error * dt;
+  float pd = kp * error + d;
+  float hi = umax - pd, lo = umin - pd, integral;
   if (error > 0 && i_next > hi)
     integral = py_min(i_next, py_max(integral0, hi));
   else if (error < 0 && i_next < lo)
     integral = py_max(i_next, py_min(integral0, lo));
   else
     integral = i_next;
-  double u = f->kp * error + integral + d;
-  u = u < f->umin ? f->umin : u > f->umax ? f->umax : u;
+  float u = kp * error + integral + d;
+  u = u < umin ? umin : u > umax ? umax : u;
   *integ = integral;
   *deriv = d;
   *perr = error;
@@ -125,8 +129,8 @@ void tw_dspic_tick(void *state, int64_t cl, int64_t cr, double now_s, double *du
   if (!f->has_prev) {
     f->has_prev = 1;
   } else {
-    f->meas[0] = (double)(cl - f->prev[0]) * f->rad_per_count_tick;
-    f->meas[1] = (double)(cr - f->prev[1]) * f->rad_per_count_tick;
+    f->meas[0] = (float)(cl - f->prev[0]) * (float)f->rad_per_count_tick;
+    f->meas[1] = (float)(cr - f->prev[1]) * (float)f->rad_per_count_tick;
   }
   f->prev[0] = cl;
   f->prev[1] = cr;
@@ -139,8 +143,8 @@ void tw_dspic_tick(void *state, int64_t cl, int64_t cr, double now_s, double *du
     *duty_l = *duty_r = 0.0;
     return;
   }
-  double ul = pid(f, f->sp[0] - f->meas[0], &f->integ[0], &f->deriv[0], &f->perr[0]);
-  double ur = pid(f, f->sp[1] - f->meas[1], &f->integ[1], &f->deriv[1], &f->perr[1]);
+  float ul = pid(f, (float)f->sp[0] - (float)f->meas[0], &f->integ[0], &f->deriv[0], &f->perr[0]);
+  float ur = pid(f, (float)f->sp[1] - (float)f->meas[1], &f->integ[1], &f->deriv[1], &f->perr[1]);
   f->duty[0] = ul;
   f->duty[1] = ur;
   f->sat[0] = ul >= f->umax || ul <= f->umin;

@@ -8,10 +8,13 @@ Inputs: encoder counts (integers, the quadrature counter registers) each tick, a
 speed setpoints whenever the host sends them. Outputs: duty per wheel in [-1, 1]; the
 motor voltage is duty times the supply. State lives in the object (this is the
 embedded side, with registers), and is readable: `measured_rad_s`, `duty`, `armed`,
-`watchdog_tripped`, `saturated`. With `n=None` every value is a Python float or bool
-(the fast path `twin sim` runs 30 000 times a 150 s run); with `n=N` each is a numpy
-array of N robots, computed by the same expressions (`controllers.pid.pid_step` takes
-both), so robot i of a batch equals a single run to the last bit.
+`watchdog_tripped`, `saturated`. With `n=None` every value is a Python float or bool;
+with `n=N` each is a numpy array of N robots, computed by the same expressions
+(`controllers.pid.pid_step` takes both), so robot i of a batch equals a single run to
+the last bit. The arithmetic is the C firmware's (firmware/core/fw.c): float32, each
+operation rounded in the same order, so this and the firmware a robot is flashed with
+give the same duties to the bit (tests/test_firmware_c.py compares them state for
+state); the state's doubles hold those float32 values exactly.
 
 Behaviour, as the firmware would have it:
 - measured speed = (count difference) / cpr * 2 pi * rate: the only view of the wheels;
@@ -35,9 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from controllers._ops import new_tuple as _new
 from controllers.pid import PIDParams, PIDState, pid_step
-from controllers.pid import pid_step_float as _pid_float
 
 from ..kernel import DsPicState
 from .base import LastCountsDriver
@@ -78,7 +79,25 @@ class DsPicConfig:
 
     @property
     def pid(self) -> PIDParams:
-        return PIDParams(kp=self.kp, ki=self.ki, kd=self.kd, dt_s=1.0 / self.rate_hz)
+        """The PID's parameters as the firmware holds them: float32, dt = 1.0f / rate
+        (firmware/core/fw.c's fw_init). Gains may be arrays, one per robot of a batch."""
+        return PIDParams(kp=_f32(self.kp), ki=_f32(self.ki), kd=_f32(self.kd), dt_s=F32(1.0) / F32(self.rate_hz))
+
+
+F32 = np.float32
+#: 2 pi as the C firmware's float literal (FW_TWO_PI) rounds it
+TWO_PI_F32 = F32(2.0 * math.pi)
+
+
+def _f32(x: Any) -> Any:
+    """A float32 scalar, or a float32 array for one value per robot."""
+    return F32(x) if np.ndim(x) == 0 else np.asarray(x, dtype=np.float32)
+
+
+def rad_per_count_tick(encoder_cpr: Any, rate_hz: float) -> Any:
+    """One count in one firmware period, as rad/s: 2 pi / cpr * rate, in that order and in
+    float32 (firmware/core/fw.c's fw_init)."""
+    return TWO_PI_F32 / _f32(encoder_cpr) * F32(rate_hz)
 
 
 
@@ -172,9 +191,7 @@ class DsPicFirmware:
         # integer microseconds, as the C core and the protocol count them: float seconds
         # made (k + 40) * 5 ms - k * 5 ms exceed 0.2 s for two k in five, a tick early
         self._watchdog_us = round(config.watchdog_s * 1e6)
-        self._rad_per_count_tick = 2.0 * math.pi / np.asarray(config.encoder_cpr) * config.rate_hz
-        if n is None:
-            self._rad_per_count_tick = float(self._rad_per_count_tick)
+        self._rad_per_count_tick = rad_per_count_tick(config.encoder_cpr, config.rate_hz)
         self.tick = self._tick_float if n is None else self._tick_array
         self.reset()
 
@@ -189,7 +206,7 @@ class DsPicFirmware:
                 c.zero()
             else:
                 ctypes.memset(ctypes.addressof(c), 0, ctypes.sizeof(c))
-            c.rad_per_count_tick = self._rad_per_count_tick
+            c.rad_per_count_tick = float(self._rad_per_count_tick)
             c.watchdog_us = self._watchdog_us
             self._params_to_state()
             self._bind_views()
@@ -217,7 +234,8 @@ class DsPicFirmware:
         p = self._pid
         c, v = self._c, self._v
         if c is not None:
-            c.kp, c.ki, c.kd, c.dt = p.kp, p.ki, p.kd, p.dt_s
+            # float32 values, held exactly in the struct's doubles (the C tick casts back)
+            c.kp, c.ki, c.kd, c.dt = float(p.kp), float(p.ki), float(p.kd), float(p.dt_s)
             c.umin, c.umax, c.nfilt = p.u_min, p.u_max, p.derivative_filter_n
         if v is not None:
             for field, value in (("kp", p.kp), ("ki", p.ki), ("kd", p.kd), ("dt", p.dt_s), ("umin", p.u_min),
@@ -274,21 +292,22 @@ class DsPicFirmware:
         robot (and clears a watchdog trip); without it a disarmed robot stays disarmed,
         which is the latch. `enable=False` stops and disarms."""
         c = self._c
+        # the setpoints as the firmware holds them: float32 (fw_command's float arguments)
         if c is not None and c.armed and arm and enable:
             # the host's every period in `twin sim`: an armed robot gets a new setpoint
             sp = self.setpoint_rad_s
-            sp[0] = w_left
-            sp[1] = w_right
+            sp[0] = float(F32(w_left))
+            sp[1] = float(F32(w_right))
             c.last_cmd_us = round(now_s * 1e6)
             c.has_cmd = True
             return
         sp = self.setpoint_rad_s
         if self.n is None:
-            sp[0] = w_left
-            sp[1] = w_right
+            sp[0] = float(F32(w_left))
+            sp[1] = float(F32(w_right))
         else:
-            sp[0][...] = w_left
-            sp[1][...] = w_right
+            sp[0][...] = np.asarray(w_left, dtype=np.float32)
+            sp[1][...] = np.asarray(w_right, dtype=np.float32)
         self._last_command_us = round(now_s * 1e6)
         if not enable:
             self._disarm(True)
@@ -349,8 +368,8 @@ class DsPicFirmware:
         counts[1] = counts_right
         if c.has_prev:
             k = self._rad_per_count_tick
-            meas[0] = (counts_left - prev[0]) * k
-            meas[1] = (counts_right - prev[1]) * k
+            meas[0] = float(F32(counts_left - prev[0]) * k)
+            meas[1] = float(F32(counts_right - prev[1]) * k)
         else:
             c.has_prev = True
         prev[0] = counts_left
@@ -361,13 +380,13 @@ class DsPicFirmware:
         if not c.armed:
             return 0.0, 0.0
         p, sp, ig, dv, pe = self._pid, self.setpoint_rad_s, self._integ, self._deriv, self._perr
-        ul, (ig[0], dv[0], pe[0]) = _pid_float(sp[0] - meas[0], _new(PIDState, (ig[0], dv[0], pe[0])), p)
-        ur, (ig[1], dv[1], pe[1]) = _pid_float(sp[1] - meas[1], _new(PIDState, (ig[1], dv[1], pe[1])), p)
         duty, sat = self.duty, self.saturated
-        duty[0], duty[1] = ul, ur
-        sat[0] = ul >= p.u_max or ul <= p.u_min
-        sat[1] = ur >= p.u_max or ur <= p.u_min
-        return ul, ur
+        for i in (0, 1):  # in float32, as the C firmware: the state holds float32 values
+            u, new = pid_step(F32(sp[i]) - F32(meas[i]), PIDState(F32(ig[i]), F32(dv[i]), F32(pe[i])), p)
+            ig[i], dv[i], pe[i] = float(new.integral), float(new.derivative), float(new.prev_error)
+            duty[i] = u = float(u)
+            sat[i] = u >= p.u_max or u <= p.u_min
+        return duty[0], duty[1]
 
     def _tick_array(self, counts_left: np.ndarray, counts_right: np.ndarray, *,
                     now_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -381,8 +400,8 @@ class DsPicFirmware:
         counts[1][...] = counts_right
         if v["has_prev"][0]:
             k = self._rad_per_count_tick
-            meas[0][...] = (counts_left - prev[:, 0]) * k
-            meas[1][...] = (counts_right - prev[:, 1]) * k
+            meas[0][...] = (counts_left - prev[:, 0]).astype(np.float32) * k
+            meas[1][...] = (counts_right - prev[:, 1]).astype(np.float32) * k
         else:
             v["has_prev"] = True
         prev[:, 0] = counts_left
@@ -399,8 +418,10 @@ class DsPicFirmware:
         p, sp = self._pid, self.setpoint_rad_s
         ig, dv, pe = self._integ, self._deriv, self._perr
         every = armed.all()  # the usual case: no robot to hold back, no masking
-        for i in (0, 1):
-            u, new = pid_step(sp[i] - meas[i], PIDState(ig[:, i], dv[:, i], pe[:, i]), p)
+        f32 = np.float32
+        for i in (0, 1):  # float32 columns: every operation rounded as the C firmware's
+            u, new = pid_step(sp[i].astype(f32) - meas[i].astype(f32),
+                              PIDState(ig[:, i].astype(f32), dv[:, i].astype(f32), pe[:, i].astype(f32)), p)
             sat = (u >= p.u_max) | (u <= p.u_min)
             if every:
                 ig[:, i], dv[:, i], pe[:, i] = new
