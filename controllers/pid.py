@@ -65,7 +65,8 @@ class PIDState(NamedTuple):
 
 def pid_step(error, state: PIDState, p: PIDParams):
     """One PID update. Returns (u, new_state); u is saturated to [u_min, u_max]."""
-    if np.any(p.kd > 0.0):
+    # a scalar gain compared as one: np.any on a scalar costs more than the rest of the step
+    if (p.kd > 0.0) if is_scalar(p.kd) else np.any(p.kd > 0.0):
         tf = p.kd / (np.maximum(p.kp, 1e-12) * p.derivative_filter_n)
         d = (tf * state.derivative + p.kd * (error - state.prev_error)) / (tf + p.dt_s)
     else:
