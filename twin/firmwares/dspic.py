@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from array import array
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
@@ -193,6 +194,7 @@ class DsPicFirmware:
         self._watchdog_us = round(config.watchdog_s * 1e6)
         self._rad_per_count_tick = rad_per_count_tick(config.encoder_cpr, config.rate_hz)
         self.tick = self._tick_float if n is None else self._tick_array
+        self._f32 = array("f", (0.0, 0.0))
         self.reset()
 
     def reset(self) -> None:
@@ -292,19 +294,25 @@ class DsPicFirmware:
         robot (and clears a watchdog trip); without it a disarmed robot stays disarmed,
         which is the latch. `enable=False` stops and disarms."""
         c = self._c
-        # the setpoints as the firmware holds them: float32 (fw_command's float arguments)
+        # the setpoints as the firmware holds them: float32 (fw_command's float arguments),
+        # rounded through a float32 buffer (a quarter of what numpy's scalar costs)
         if c is not None and c.armed and arm and enable:
             # the host's every period in `twin sim`: an armed robot gets a new setpoint
-            sp = self.setpoint_rad_s
-            sp[0] = float(F32(w_left))
-            sp[1] = float(F32(w_right))
+            sp, f = self.setpoint_rad_s, self._f32
+            f[0] = w_left
+            f[1] = w_right
+            sp[0] = f[0]
+            sp[1] = f[1]
             c.last_cmd_us = round(now_s * 1e6)
             c.has_cmd = True
             return
         sp = self.setpoint_rad_s
         if self.n is None:
-            sp[0] = float(F32(w_left))
-            sp[1] = float(F32(w_right))
+            f = self._f32
+            f[0] = w_left
+            f[1] = w_right
+            sp[0] = f[0]
+            sp[1] = f[1]
         else:
             sp[0][...] = np.asarray(w_left, dtype=np.float32)
             sp[1][...] = np.asarray(w_right, dtype=np.float32)
