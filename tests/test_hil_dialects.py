@@ -69,8 +69,9 @@ def test_an_excite_session_calibrates_the_twin_to_a_robot_it_does_not_match(tmp_
     finally:
         finish_emulator(emu)
     capsys.readouterr()
-    out = tmp_path / "calibrated.xml"
+    out = tmp_path / "newdir5" / "calibrated.xml"  # a folder that is not there yet: made, not a traceback
     assert main(["calibrate", str(session), "--out", str(out), "--json"]) == 0
+    assert out.is_file()
     cal = json.loads(last_json(capsys))
     par = cal["parameters"]
     free = [n for n, p in par.items() if p["fixed"] is None]

@@ -198,13 +198,12 @@ def test_an_emulator_refuses_a_port_a_host_holds(silent_pty):
 @pytest.mark.parametrize("kind", ["dspic", "ros_arduino_bridge"])
 def test_an_emulator_reports_and_exits_130_on_ctrl_c(kind):
     import signal
-    import time
 
     p = subprocess.Popen([*TWIN, "emulate", "line", "--firmware", kind], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
+        # its handlers are in place before it prints the port: Ctrl-C may come at once
         assert p.stdout.readline().startswith("PORT ")
-        time.sleep(0.5)
         p.send_signal(signal.SIGINT)
         _out, err = p.communicate(timeout=30)
     finally:

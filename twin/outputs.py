@@ -81,16 +81,10 @@ class OutDir:
     @classmethod
     def make(cls, out: str | Path) -> OutDir:
         path = Path(out)
-        missing = []
-        p = path
-        while not p.exists() and p != p.parent:
-            missing.append(p)
-            p = p.parent
         try:
-            path.mkdir(parents=True, exist_ok=True)
+            made = cls(path, _mkdirs(path))
         except OSError as e:
             raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
-        made = cls(path, missing[::-1])
         reason = _unwritable(path)
         if reason is not None:
             made.discard()
@@ -113,6 +107,18 @@ class OutDir:
             except OSError:  # not empty (or gone): it and its parents are not ours to remove
                 continue
         self.created.clear()
+
+
+def _mkdirs(folder: Path) -> list[Path]:
+    """Make `folder` and its missing parents (OSError as mkdir raises it); the folders made,
+    outermost first, for `OutDir.discard` to take away again."""
+    missing = []
+    p = folder
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing[::-1]
 
 
 def _unwritable(folder: Path) -> str | None:
@@ -145,16 +151,10 @@ def check_output_file(path: str | Path, *, arg: str, suffix: str | None = None, 
         raise SinkError(f"'{path}' exists and is not replaced; give another name, or --force to replace it",
                         arg=arg)
     parent = path.parent
-    missing = []
-    p = parent
-    while not p.exists() and p != p.parent:
-        missing.append(p)
-        p = p.parent
     try:
-        parent.mkdir(parents=True, exist_ok=True)
+        made = _mkdirs(parent)
     except OSError as e:
         raise SinkError(f"cannot create the folder '{parent}': {e.strerror or e}", arg=arg) from None
-    made = missing[::-1]
     reason = _unwritable(parent)
     if reason is not None:
         OutDir(parent, made).discard()
@@ -164,9 +164,6 @@ def check_output_file(path: str | Path, *, arg: str, suffix: str | None = None, 
     return path
 
 
-def prepare_out_dir(out: str | Path) -> Path:
-    """The folder, created if need be (callers that clean up after a failure use OutDir)."""
-    return OutDir.make(out).path
 
 
 def write_outputs(out_dir: Path, metrics: dict[str, Any], log: dict[str, np.ndarray], rows: int, *,
