@@ -245,6 +245,7 @@ def _stopped_code(signum: int | None) -> int:
 def _emulate_text(args: argparse.Namespace, scenario) -> int:
     """`twin emulate --firmware ros_arduino_bridge`: the twin behind a pty speaking
     ROSArduinoBridge's text protocol at its baud's pace (hil.ros_arduino_bridge)."""
+    from .emulator import install_signal_handlers
     from .ros_arduino_bridge import RabEmulator, RabEmulatorOptions
 
     for name in ("drop", "corrupt", "latency_ms", "jitter_ms"):
@@ -259,8 +260,7 @@ def _emulate_text(args: argparse.Namespace, scenario) -> int:
         raise ScenarioError(str(e)) from None
     except OSError as e:
         raise ScenarioError(f"cannot open {args.port}: {e.strerror}") from None
-    signal.signal(signal.SIGTERM, emu.stop)
-    signal.signal(signal.SIGINT, emu.stop)
+    install_signal_handlers(emu)
     print(emu.banner(), file=sys.stderr, flush=True)
     print(f"PORT {emu.port.path}", flush=True)
     stats = emu.run()
@@ -389,9 +389,23 @@ def cmd_hil(args: argparse.Namespace) -> int:
 
         text = excitation_summary(result.log, host.core.rows, setpoints.segments)
         if o.record is not None:
-            lines.append(f"calibrate the twin to it: twin calibrate {o.record}")
+            lines.append(_calibration_line(o.record))
     finish_outputs(args, o, result, host.core.rows, scenario, extra_lines=lines, summary_text=text)
     return 0
+
+
+def _calibration_line(session: Path) -> str:
+    """What `twin calibrate` will make of an excitation session, by the checks it runs."""
+    from twin.calibrate import CalibrationError, check_excitation
+
+    from .calibrate import recording_from_session
+
+    try:
+        rec, _ = recording_from_session(session)
+        check_excitation(rec)
+    except CalibrationError as e:
+        return f"twin calibrate would refuse this session: {e}"
+    return f"calibrate the twin to it: twin calibrate {session}"
 
 
 def _run_host(host, o, emu, not_applied: list) -> tuple:
@@ -416,6 +430,11 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario, not_applied: list) 
     for name in ("passive", "excite", "reconnect"):
         if getattr(args, name):
             raise ScenarioError(f"--{name} is for our protocol's robots; ROSArduinoBridge has no such mode here")
+    if args.port is not None and args.speed != 1.0:
+        # our protocol's robots report their clock; a ROSArduinoBridge board has none to say
+        # it runs faster, so the host could only guess
+        raise ScenarioError(" sets the emulator this command starts; a board on --port runs at its own pace, and "
+                            "ROSArduinoBridge reports no clock to follow: leave --speed out", arg="speed")
     gains = None
     if args.gains is not None:
         if len(args.gains) != 4 or not all(float(g).is_integer() for g in args.gains):
@@ -434,7 +453,8 @@ def _hil_text(args: argparse.Namespace, raw: dict, scenario, not_applied: list) 
         opts = RabHostOptions(port=port, duration_s=scenario.duration_s, gains=gains,
                               baudrate=None if args.baud == DEFAULT_BAUD else args.baud,
                               record=o.record, shadow=not args.no_shadow,
-                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0), speed=args.speed,
+                              timeout_s=max(args.telemetry_timeout_ms / 1e3, 1.0),
+                              speed=args.speed if args.port is None else 1.0,
                               meta={"scenario": raw, "disturbances_not_applied": not_applied})
         host = RabHost(scenario, opts, sinks=[o.sink] if o.sink else [])
     except BaseException:
@@ -488,7 +508,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from twin.calibrate import DEFAULT_PARAMS, calibrate, check_param_names, write_calibrated
     from twin.errors import SinkError
-    from twin.outputs import OutDir, check_output_file
+    from twin.outputs import OutDir, check_output_file, discard_made
 
     from .calibrate import recording_from_session
 
@@ -499,7 +519,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     report = None
     try:
         if args.report:
-            report = OutDir.make(args.report)
+            report = OutDir.make(args.report, arg="report")
         recs, models = [], set()
         for p in args.sessions:
             path = Path(p)
@@ -515,17 +535,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except BaseException:
         if report is not None:
             report.discard()  # a failed fit leaves no empty --report folder behind
-        OutDir(Path("."), created).discard()
+        discard_made(created)
         raise
     # the fitted values are printed whether or not the files can be written: a late
     # failure (a full disk, a folder removed during the fit) must not lose them
-    written, failed = [], None
+    written, failed, failed_flag = [], None, None
     try:
         if out is not None:
+            failed_flag = "out"
             written += write_calibrated(cal, out)
         if report is not None:
             from .calibrate import write_report
 
+            failed_flag = "report"
             written += write_report(cal, recs, model, report.path)
     except OSError as e:
         failed = e
@@ -537,7 +559,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             print("  wrote " + ", ".join(str(w) for w in written))
     if failed is not None:
         raise SinkError(f"cannot write the calibration's files ({failed.strerror or failed}); the fitted values "
-                        "are printed above", arg="out" if out is not None else "report")
+                        "are printed above", arg=failed_flag)
     return 0
 
 
@@ -545,17 +567,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from twin.outputs import atomic_write
+    from twin.errors import SinkError
+    from twin.outputs import atomic_write, check_output_file
 
     from .bench import format_table, run_bench, to_json, verdicts
 
-    out = Path(args.out) if args.out else None
-    if out is not None and (out.is_dir() or not out.parent.exists()):
-        raise ScenarioError(f"--out: cannot write '{out}' (a folder, or its folder does not exist)")
+    out = check_output_file(args.out, arg="out") if args.out else None
     figures = run_bench(quick=args.quick, progress=lambda msg: print(f"bench: {msg} ...", file=sys.stderr))
-    if out is not None:
-        atomic_write(out, lambda f: f.write(to_json(figures) + "\n"))
     print(to_json(figures) if args.json else format_table(figures))
+    if out is not None:
+        try:
+            atomic_write(out, lambda f: f.write(to_json(figures) + "\n"))
+        except OSError as e:  # minutes of measurement: printed above whatever the disk says
+            raise SinkError(f"cannot write '{out}' ({e.strerror or e}); the figures are printed above",
+                            arg="out") from None
     missed = [k for k, ok in verdicts(figures).items() if not ok]
     if args.check and missed:
         print(f"twin: bench targets missed: {', '.join(missed)}", file=sys.stderr)

@@ -116,6 +116,11 @@ class RabHost:
             to_ticks = SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=fw.host_carry)
             return core.drive(lambda: self._loop(core, to_ticks), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
+        except BaseException:
+            if self.session is not None:  # the board never answered: nothing unrepeatable to keep
+                self.session.close()
+                self.session.discard_if_silent()
+            raise
         finally:
             self._shutdown()
 

@@ -55,7 +55,7 @@ from twin.scenario import Scenario
 
 from .emulator import PortGone, RawPort
 from .host import HilInputError, LinkFailure
-from .sniff import dialect_hint, looks_like, probe_frame
+from .sniff import OUR_BAUD, dialect_hint, looks_like, probe_frame
 
 # the emulator ----------------------------------------------------------------------------
 
@@ -348,25 +348,34 @@ class RabClient:
                 heard = reply
             if time.monotonic() >= deadline:
                 break
-        if self._sniff_ours():
-            raise HilInputError(dialect_hint("dspic", self.url))
+        ours = self._sniff_ours()
+        if ours is not None:
+            raise HilInputError(dialect_hint("dspic", self.url, baud=None if ours == self.port.baudrate else ours))
         if heard is None:
             raise ReplyTimeout(f"no answer from {self.url} to 'b' within {timeout_s:g} s: no board, the wrong "
                                f"port, the wrong baud, or still in its bootloader")
         raise BadReply(f"{self.url} answers 'b' with {heard!r}: not ROSArduinoBridge (or the wrong baud)")
 
-    def _sniff_ours(self, wait_s: float = 0.5) -> bool:
-        """Whether this project's protocol answers a HELLO here (hil.sniff): a robot of the
-        other dialect, silent to text lines."""
+    def _sniff_ours(self, wait_s: float = 0.5) -> int | None:
+        """The baud at which this project's protocol answers a HELLO here (hil.sniff), at
+        this port's baud or at that protocol's own (921 600), or None: a robot of the other
+        dialect is silent to text lines."""
         p = self.port
-        try:
-            p.reset_input_buffer()
-            p.write(probe_frame())
-            p.timeout = wait_s
-            heard = p.read(4096)
-        except (serial.SerialException, OSError):
-            return False
-        return looks_like(heard) == "dspic"
+        first = p.baudrate
+        for baud in dict.fromkeys((first, OUR_BAUD)):
+            try:
+                p.baudrate = baud
+                p.reset_input_buffer()
+                p.write(probe_frame())
+                p.timeout = wait_s
+                heard = p.read(4096)
+            except (serial.SerialException, OSError, ValueError):
+                continue
+            if looks_like(heard) == "dspic":
+                return baud
+        with contextlib.suppress(serial.SerialException, OSError, ValueError):
+            p.baudrate = first
+        return None
 
     def connect(self, *, timeout_s: float = 5.0) -> int:
         """wait_for_board, then `e` to tell a USE_BASE build from one without."""

@@ -39,6 +39,7 @@ class SessionWriter:
         self.t0 = t0
         self._lock = threading.Lock()
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.heard = False  # an RX record written: the robot spoke
         self._f = open(self.path, "wb")  # noqa: SIM115 - held for the session, closed in close()
         self._f.write(MAGIC)
         self._write(META, t0, json.dumps(meta).encode())
@@ -52,7 +53,15 @@ class SessionWriter:
             self._f.flush()
 
     def rx(self, t: float, body: bytes) -> None:
+        if body:  # a text dialect records an empty reply to a request that timed out
+            self.heard = True
         self._write(RX, t, body)
+
+    def discard_if_silent(self) -> None:
+        """Remove the (closed) file if the robot never said anything into it: a run that
+        failed to connect leaves no session to be refused next time."""
+        if not self.heard and self._f.closed:
+            self.path.unlink(missing_ok=True)
 
     def tx(self, t: float, body: bytes) -> None:
         self._write(TX, t, body)

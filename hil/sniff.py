@@ -23,6 +23,8 @@ from .protocol import LAYOUT_HASH, Decoder, Hello, Info, encode
 PROBE_TEXT = b"\re\r"
 #: the bauds a silent port is tried at, the usual ones of both dialects first
 BAUDS = (57600, 921600, 115200, 9600, 230400, 460800)
+#: this protocol's default baud (docs/protocol.md, the baud arithmetic)
+OUR_BAUD = 921600
 
 _TEXT_LINE = re.compile(rb"(Invalid Command|OK|-?\d+ -?\d+|\d{4,7})\r?\n")
 
@@ -50,5 +52,6 @@ def dialect_hint(kind: str | None, port: str, *, baud: int | None = None) -> str
                 "ros_arduino_bridge" + (f" --baud {baud}" if baud is not None and baud != 57600 else ""))
     if kind == "dspic":
         return (f"{port} answers{at} in this project's binary protocol (an INFO to HELLO), not ROSArduinoBridge's: "
-                "leave out --firmware ros_arduino_bridge" + (f" and give --baud {baud}" if baud is not None else ""))
+                "leave out --firmware ros_arduino_bridge"
+                + (f" and give --baud {baud}" if baud is not None and baud != OUR_BAUD else ""))
     return None

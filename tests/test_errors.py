@@ -9,6 +9,7 @@ import shlex
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -70,8 +71,9 @@ def test_no_traceback_in_a_real_process(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def _fake_robot(info: P.Info, *, version: int = P.PROTOCOL_VERSION):
-    """A pty whose far end answers every HELLO with `info`: a robot built differently."""
+def _fake_robot(info: P.Info, *, version: int = P.PROTOCOL_VERSION, quiet_s: float = 0.0):
+    """A pty whose far end answers every HELLO with `info`: a robot built differently.
+    `quiet_s`: it answers none until that long after the first byte (a robot booting)."""
     import os
     import tty
 
@@ -82,6 +84,7 @@ def _fake_robot(info: P.Info, *, version: int = P.PROTOCOL_VERSION):
 
     def serve():
         dec = P.Decoder()
+        first = None
         while not stop.is_set():
             try:
                 import select
@@ -92,8 +95,9 @@ def _fake_robot(info: P.Info, *, version: int = P.PROTOCOL_VERSION):
                 data = os.read(master, 4096)
             except OSError:
                 return
+            first = time.monotonic() if first is None else first
             for f in dec.feed(data):
-                if isinstance(f.message, P.Hello):
+                if isinstance(f.message, P.Hello) and time.monotonic() - first >= quiet_s:
                     os.write(master, P.encode(info, 0, version=version))
 
     th = threading.Thread(target=serve, daemon=True)
@@ -126,3 +130,16 @@ def test_a_robot_built_from_another_protocol_is_named(capsys, info, version, wor
         close()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
+
+
+@pytest.mark.realtime
+def test_a_robot_that_answers_just_after_the_handshake_window_is_taken(capsys):
+    # its INFO comes to the first probe at the baud asked for: the run goes on (here to the
+    # telemetry this scripted robot never sends), not to "give --baud" the same baud
+    path, close = _fake_robot(INFO, quiet_s=2.1)
+    try:
+        assert main(["hil", "circle", "--port", path, "--duration", "1"]) == 1
+    finally:
+        close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no telemetry for 250 ms" in err[0], err

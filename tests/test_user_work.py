@@ -99,6 +99,7 @@ def test_tuned_gains_survive_a_write_that_fails_at_the_end(full_disk, capsys):
     assert [p.name for p in full_disk.iterdir()] == ["filler"]
 
 
+@pytest.mark.realtime
 def test_a_recorded_session_is_never_replaced_silently(tmp_path):
     session = tmp_path / "s.twinsession"
     first = subprocess.run([*TWIN, "hil", "line", "--speed", "10", "--duration", "1", "--record", str(session)],
@@ -123,6 +124,7 @@ def test_an_excitation_too_short_is_one_line(capsys):
     assert line.startswith("twin: --duration") and "5 s" in line, line
 
 
+@pytest.mark.realtime
 def test_an_excitation_run_prints_what_it_measured(tmp_path):
     session = tmp_path / "ex.twinsession"
     r = subprocess.run([*TWIN, "hil", "circle", "--excite", "--duration", "6", "--speed", "5", "--record",
@@ -130,7 +132,8 @@ def test_an_excitation_run_prints_what_it_measured(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "excitation: 6.0 s" in r.stdout and "wheel speed measured" in r.stdout, r.stdout
     assert "on the path" not in r.stdout  # the tracking summary means nothing here
-    assert f"twin calibrate {session}" in r.stdout
+    # 6 s is too little to fit: the line says what calibrate will say, by calibrate's own check
+    assert "twin calibrate would refuse this session" in r.stdout and "excites too little" in r.stdout, r.stdout
 
 
 @pytest.fixture
@@ -171,6 +174,7 @@ def test_a_silent_port_is_tried_at_every_baud(silent_pty):
     assert "no answer to HELLO" in line and "57600" in line and "921600" in line, line
 
 
+@pytest.mark.realtime
 def test_calibrating_a_rosarduinobridge_session_says_what_it_is(tmp_path, capsys):
     session = tmp_path / "rab.twinsession"
     r = subprocess.run([*TWIN, "hil", "line", "--firmware", "ros_arduino_bridge", "--speed", "5", "--duration", "1",
@@ -245,6 +249,7 @@ def test_rosarduinobridge_at_speed_5_equals_speed_1(tmp_path, record_property):
     assert max(r["max_wheel_speed_rad_s"] for r in (*ones, fast)) <= 9.9
 
 
+@pytest.mark.realtime
 def test_rab_replay_takes_the_speed_of_its_session(tmp_path, capsys):
     # a session recorded at --speed 5 replays to the live run: its robot times are the
     # host's times 5 times over, as the live host took them
@@ -272,3 +277,23 @@ def test_the_install_hint_fits_a_source_checkout():
     # these tests run from the checkout: pip install 'diffbot-twin[plot]' would fetch the
     # package from an index rather than install this tree's extra
     assert install_hint("plot") == f"pip install '{root}[plot]' (this source checkout)"
+
+
+def test_tune_will_not_save_over_the_scenario_it_tunes(tmp_path, capsys):
+    scenario = tmp_path / "mine.toml"
+    scenario.write_text('include = "circle"\nduration_s = 3.0\n')
+    before = scenario.read_text()
+    assert main(["tune", str(scenario), "--budget", "4", "--save", str(scenario)]) == 2
+    assert "is the scenario being tuned" in _one_line(capsys.readouterr().err)
+    assert scenario.read_text() == before
+
+
+@pytest.mark.realtime
+def test_a_failed_connect_leaves_no_session_to_refuse(tmp_path, silent_pty):
+    # the robot never answered: the file holds nothing of it, so the same command runs again
+    session = tmp_path / "s.twinsession"
+    for _ in range(2):
+        r = subprocess.run([*TWIN, "hil", "line", "--port", silent_pty, "--duration", "1", "--record", str(session)],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and "no answer to HELLO" in _one_line(r.stderr), r.stderr
+        assert not session.exists()

@@ -164,7 +164,9 @@ class RunOutputs:
         finally:
             if self.out_dir is not None:
                 self.out_dir.discard()
-            _discard(self.created)
+            from .outputs import discard_made
+
+            discard_made(self.created)
 
 
 def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs:
@@ -175,7 +177,7 @@ def prepare_outputs(args: argparse.Namespace, recording_name: str) -> RunOutputs
     if not (math.isfinite(args.display_rate) and args.display_rate > 0):
         raise ScenarioError(f"--display-rate must be > 0 Hz, got {args.display_rate:g}")
     o = RunOutputs()
-    o.out_dir = OutDir.make(args.out) if args.out else None
+    o.out_dir = OutDir.make(args.out, arg="out") if args.out else None
     try:
         if getattr(args, "record", None):
             from .outputs import check_output_file
@@ -213,15 +215,24 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
 
     written = []
     rec = result.record
-    if o.out is not None:
-        write_outputs(o.out, result.metrics, result.log, rows, chunks=rec.chunks() if rec is not None else None)
-        written += [o.out / "metrics.json", o.out / "timeseries.csv"]
-    if o.plot is not None:
-        from .plot import save_summary_png
+    # the run is done: a file that cannot be written now (a full disk, a folder removed
+    # during the run) still leaves the summary printed, then one line names it
+    failed: tuple[str, Any, OSError] | None = None
+    try:
+        if o.out is not None:
+            write_outputs(o.out, result.metrics, result.log, rows, chunks=rec.chunks() if rec is not None else None)
+            written += [o.out / "metrics.json", o.out / "timeseries.csv"]
+    except OSError as e:
+        failed = ("out", o.out, e)
+    try:
+        if o.plot is not None:
+            from .plot import save_summary_png
 
-        # a long run's figure draws every k-th row, read a chunk at a time
-        log, n = rec.thinned() if rec is not None else (result.log, rows)
-        written.append(save_summary_png(log, n, result.metrics, scenario, o.plot))
+            # a long run's figure draws every k-th row, read a chunk at a time
+            log, n = rec.thinned() if rec is not None else (result.log, rows)
+            written.append(save_summary_png(log, n, result.metrics, scenario, o.plot))
+    except OSError as e:
+        failed = failed or ("plot", o.plot, e)
     if o.sink is not None and o.sink.rrd_path is not None:
         written.append(o.sink.rrd_path)
     if o.record is not None and o.record.exists():
@@ -233,6 +244,9 @@ def finish_outputs(args: argparse.Namespace, o: RunOutputs, result, rows: int, s
         for line in extra_lines:
             print(f"  {line}")
     _print_written(written, json_mode=args.json)
+    if failed is not None:
+        flag, path, e = failed
+        _raise_late(e, flag, path, what="the run's figures are printed above")
     if o.sink is not None and o.sink.serve_url is not None:
         _serve_until_interrupted(o.sink.serve_url, o.sink)
 
@@ -278,13 +292,20 @@ def cmd_tune(args: argparse.Namespace) -> int:
     save = None
     created: list = []
     if args.save:
+        from pathlib import Path
+
         from .outputs import check_output_file
 
+        if args.scenario.endswith(".toml") and Path(args.save).resolve() == Path(args.scenario).resolve():
+            raise ScenarioError(f" '{args.save}' is the scenario being tuned: the saved file includes the scenario it "
+                                "tunes, so it cannot replace it; give another name", arg="save")
         save = check_output_file(args.save, arg="save", suffix=".toml", created=created)
     try:
         runner, not_applied = _runner(args)
     except BaseException:
-        _discard(created)
+        from .outputs import discard_made
+
+        discard_made(created)
         raise
     try:
         def progress(gen: int, used: int, best: float) -> None:
@@ -294,7 +315,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         result = tune(runner, names=names, budget=args.budget, objective=args.objective, seed=args.seed,
                       popsize=args.popsize, progress=progress)
     except BaseException:
-        _discard(created)
+        from .outputs import discard_made
+
+        discard_made(created)
         raise
     finally:
         runner.close()
@@ -337,14 +360,6 @@ def _include_path(scenario: str) -> str:
     return scenario if not scenario.endswith(".toml") else str(Path(scenario).resolve())
 
 
-def _discard(created: list) -> None:
-    """Remove the folders an output check made for a run that then failed, if empty."""
-    if created:
-        from .outputs import OutDir
-
-        OutDir(created[-1], created).discard()
-
-
 def _write_late(path, text: Callable[[], str]) -> OSError | None:
     """Write a finished result's file; the error, if the write failed, for `_raise_late`
     after the result itself is printed."""
@@ -359,11 +374,11 @@ def _write_late(path, text: Callable[[], str]) -> OSError | None:
     return None
 
 
-def _raise_late(failed: OSError | None, arg: str, path) -> None:
+def _raise_late(failed: OSError | None, arg: str, path, *, what: str = "the result is printed above") -> None:
     if failed is not None:
         from .errors import SinkError
 
-        raise SinkError(f"cannot write '{path}' ({failed.strerror or failed}); the result is printed above", arg=arg)
+        raise SinkError(f"cannot write '{path}' ({failed.strerror or failed}); {what}", arg=arg)
 
 
 def _tuned_value(row: dict[str, Any], name: str):
@@ -415,7 +430,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.out:
             from .outputs import OutDir
 
-            out_dir = OutDir.make(args.out)
+            out_dir = OutDir.make(args.out, arg="out")
         cb = _progress(sys.stderr.isatty())
         result = sweep(runner, vary, samples=args.samples, seed=args.seed, progress=cb)
         if cb is not None:
@@ -473,7 +488,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
 
     if (args.rrd or args.plot) and not args.out:
         raise ScenarioError("--rrd and --plot of twin paper write under --out DIR; give --out")
-    out_dir = OutDir.make(args.out) if args.out else None
+    out_dir = OutDir.make(args.out, arg="out") if args.out else None
     results = {}
     written: list[Any] = []
     try:

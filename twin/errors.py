@@ -61,11 +61,38 @@ def require(module: str, extra: str, what: str) -> None:
 
 
 def install_hint(extra: str) -> str:
-    """How to install an extra: from the source checkout this twin runs from, or from the
-    index when it was installed as a package."""
+    """How to install an extra: from the source checkout this twin runs from or was
+    installed from (`pip install .` records it in the distribution's direct_url.json),
+    else from the index."""
     from pathlib import Path
 
     checkout = Path(__file__).resolve().parents[1]
     if (checkout / "pyproject.toml").is_file() and (checkout / "twin").is_dir():
         return f"pip install '{checkout}[{extra}]' (this source checkout)"
+    source = _installed_from()
+    if source is not None:
+        return f"pip install '{source}[{extra}]' (the checkout this twin was installed from)"
     return f"pip install 'diffbot-twin[{extra}]'"
+
+
+def _installed_from():
+    """The local folder the installed distribution came from (PEP 610), or None."""
+    import json
+    from importlib.metadata import PackageNotFoundError, distribution
+    from pathlib import Path
+    from urllib.parse import unquote, urlsplit
+
+    try:
+        text = distribution("diffbot-twin").read_text("direct_url.json")
+    except PackageNotFoundError:
+        return None
+    if not text:
+        return None
+    try:
+        url = urlsplit(json.loads(text).get("url", ""))
+    except (ValueError, AttributeError):
+        return None
+    if url.scheme != "file":
+        return None
+    folder = Path(unquote(url.path))
+    return folder if (folder / "pyproject.toml").is_file() else None

@@ -79,16 +79,17 @@ class OutDir:
     created: list[Path] = field(default_factory=list)
 
     @classmethod
-    def make(cls, out: str | Path) -> OutDir:
+    def make(cls, out: str | Path, *, arg: str | None = None) -> OutDir:
+        """The folder, made if missing and checked writable; `arg` names the flag in a refusal."""
         path = Path(out)
         try:
             made = cls(path, _mkdirs(path))
         except OSError as e:
-            raise SinkError(f"cannot create output folder {path}: {e.strerror or e}") from None
+            raise SinkError(f"cannot create output folder {path}: {e.strerror or e}", arg=arg) from None
         reason = _unwritable(path)
         if reason is not None:
             made.discard()
-            raise SinkError(f"output folder {path} is not writable ({reason})")
+            raise SinkError(f"output folder {path} is not writable ({reason})", arg=arg)
         return made
 
     def subdir(self, name: str) -> Path:
@@ -107,6 +108,12 @@ class OutDir:
             except OSError:  # not empty (or gone): it and its parents are not ours to remove
                 continue
         self.created.clear()
+
+
+def discard_made(made: list[Path]) -> None:
+    """Remove the folders an output check made (`check_output_file`'s `created`) that a
+    refused or failed run left empty, deepest first."""
+    OutDir(Path("."), made).discard()
 
 
 def _mkdirs(folder: Path) -> list[Path]:

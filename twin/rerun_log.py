@@ -26,8 +26,9 @@ How it behaves:
   run ends normally; an interrupted or failed run leaves the partial name, never a
   file that looks complete.
 - A flush runs whole where it falls (`twin sim`), or, with `step_budget_s` set (the HIL
-  host sets it), a piece at a time after each step, within that budget: a HIL loop's
-  next frame then never waits behind a whole flush.
+  host sets it), a piece at a time after each step (pieces until the budget is spent, at
+  least one), and the next flush starts only once the last is done: a HIL loop's next
+  frame then never waits behind a whole flush, only behind one piece.
 - Not thread-safe: one sink, one run, one thread.
 """
 
@@ -204,10 +205,12 @@ class RerunSink:
         if time.perf_counter() >= self._next_flush:
             if budget is None:
                 self.flush(sim)
-            else:
-                self._drain()  # what the budget left of the last one, before taking new rows
+                self._next_flush = time.perf_counter() + self.flush_interval_s
+            elif self._work is None:
+                # the next flush starts once the last is done, never drained whole in one
+                # step: at a slow control rate a flush then spans more than its interval
                 self._work = self._flush_work(sim)
-            self._next_flush = time.perf_counter() + self.flush_interval_s
+                self._next_flush = time.perf_counter() + self.flush_interval_s
 
     def on_finish(self, sim: RunRecord, result: Result) -> None:
         self.flush(sim)
@@ -229,8 +232,9 @@ class RerunSink:
                 pass
 
     def _work_for(self, budget_s: float) -> None:
-        """Run the pending flush's pieces until `budget_s` has passed; a piece is one or a
-        few send_columns calls, tens of microseconds."""
+        """Run the pending flush's pieces until `budget_s` has passed: at least one piece
+        (one send_columns call, or the truth columns of PIECE_ROWS rows), so a piece may
+        overrun the budget by its own length."""
         end = time.perf_counter() + budget_s
         for _ in self._work:
             if time.perf_counter() >= end:

@@ -146,13 +146,7 @@ class Host:
             self.link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
             got = self._await((P.Info,), self.opt.handshake_timeout_s / 3)
             if got is not None:
-                info = got[1].message
-                if info.layout_hash != P.LAYOUT_HASH:
-                    raise HilInputError(
-                        f"the robot speaks another protocol layout (hash {info.layout_hash:#010x}, "
-                        f"firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}); this host speaks "
-                        f"{P.LAYOUT_HASH:#010x}, protocol version {P.PROTOCOL_VERSION}")
-                return info
+                return self._checked_info(got[1].message)
             if not self.link.alive:
                 break
         seen = self.link.decoder.last_version_seen
@@ -163,15 +157,26 @@ class Host:
         silent = f"no answer to HELLO from {self.opt.port} within {self.opt.handshake_timeout_s:g} s{why}"
         if not sniff or self.opt.passive or not self.link.alive:
             raise LinkFailure(silent)
-        hint, tried = self._sniff()
+        hint, tried, info = self._sniff()
+        if info is not None:  # a robot that answers late (still booting) at the baud asked for: go on
+            return self._checked_info(info)
         if hint is not None:
             raise HilInputError(hint)
         raise LinkFailure(f"{silent}, nor to either dialect's probe at {', '.join(map(str, tried))} baud: check the "
                           "port, the cable and the robot's power")
 
-    def _sniff(self, wait_s: float = 0.3) -> tuple[str | None, list[int]]:
+    def _checked_info(self, info: P.Info) -> P.Info:
+        if info.layout_hash != P.LAYOUT_HASH:
+            raise HilInputError(
+                f"the robot speaks another protocol layout (hash {info.layout_hash:#010x}, "
+                f"firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}); this host speaks "
+                f"{P.LAYOUT_HASH:#010x}, protocol version {P.PROTOCOL_VERSION}")
+        return info
+
+    def _sniff(self, wait_s: float = 0.3) -> tuple[str | None, list[int], P.Info | None]:
         """Before the host gives up on a silent robot: is it the other dialect, or ours at
-        another baud? (hil.sniff). The hint, or None and the bauds tried."""
+        another baud? (hil.sniff). The hint (or None), the bauds tried, and the INFO of a
+        robot that answered at the baud asked for after all (the handshake goes on)."""
         link, port = self.link, self.link.port
         first = port.baudrate
         tried = []
@@ -184,16 +189,28 @@ class Host:
             link.head = bytearray()
             try:
                 link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
-                if self._await((P.Info,), wait_s) is not None:
-                    return (f"{self.opt.port} answers at {baud} baud, not {first}: give --baud {baud}"), tried
+                got = self._await((P.Info,), wait_s)
+                if got is not None:
+                    if baud != first:
+                        # a robot that was only late (booting) answers at the baud asked for
+                        # too (and a pty at any): then that baud is right and the run goes on
+                        port.baudrate = first
+                        link.send(P.Hello(layout_hash=P.LAYOUT_HASH))
+                        again = self._await((P.Info,), wait_s)
+                        if again is None:
+                            return (f"{self.opt.port} answers at {baud} baud, not {first}: give --baud {baud}",
+                                    tried, None)
+                        got = again
+                    return None, tried, got[1].message
                 link.write_raw(PROBE_TEXT)
             except LinkError:
                 break
             time.sleep(wait_s)
             heard = link.head
             if heard is not None and looks_like(heard) == "ros_arduino_bridge":
-                return dialect_hint("ros_arduino_bridge", self.opt.port, baud=None if baud == first else baud), tried
-        return None, tried
+                hint = dialect_hint("ros_arduino_bridge", self.opt.port, baud=None if baud == first else baud)
+                return hint, tried, None
+        return None, tried, None
 
     def _set_gains(self, kp: float, ki: float, kd: float) -> P.GainsAck:
         seq = self.link.send(P.SetGains(kp=kp, ki=ki, kd=kd))
@@ -234,6 +251,13 @@ class Host:
             self._ping(5)
             return core.drive(lambda: self._loop(core), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
+        except BaseException:
+            # a session the robot never spoke in holds nothing unrepeatable: it goes, so the
+            # same command may be run again without --force
+            if self.session is not None:
+                self.session.close()
+                self.session.discard_if_silent()
+            raise
         finally:
             self._shutdown()
 

@@ -53,9 +53,9 @@ known robot, and the closed-loop check of a fit).
 from .fit import Calibration, calibrate, predict_open_loop
 from .mjcf import write_calibrated, write_model
 from .params import CANDIDATES, DEFAULT_PARAMS, CalibrationError, check_param_names
-from .recording import MIN_DUTY, MIN_TRAVEL_REV, Recording
+from .recording import MIN_DUTY, MIN_TRAVEL_REV, Recording, check_excitation
 from .synthetic import Check, closed_loop_check, record
 
 __all__ = ["CANDIDATES", "DEFAULT_PARAMS", "MIN_DUTY", "MIN_TRAVEL_REV", "Calibration", "CalibrationError", "Check",
-           "Recording", "calibrate", "check_param_names", "closed_loop_check", "predict_open_loop", "record",
-           "write_calibrated", "write_model"]
+           "Recording", "calibrate", "check_excitation", "check_param_names", "closed_loop_check", "predict_open_loop",
+           "record", "write_calibrated", "write_model"]

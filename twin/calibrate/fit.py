@@ -22,7 +22,7 @@ import numpy as np
 from ..config import divides
 from ..model import load_robot
 from .params import _MOTOR_TERMS, CANDIDATES, DEFAULT_PARAMS, CalibrationError, _sysid, check_param_names
-from .recording import Recording, _check_excitation
+from .recording import Recording, check_excitation
 
 # -- the fit --------------------------------------------------------------------------
 
@@ -297,7 +297,7 @@ def calibrate(recordings: Recording | Sequence[Recording], *, model: str | Path 
         raise CalibrationError("no recordings to calibrate on")
     names = check_param_names(params)
     for rec in recs:
-        _check_excitation(rec)
+        check_excitation(rec)
     robot = load_robot(model)  # the twin's own checks: names, dcmotor actuators, numerics
     for rec in recs:
         if rec.encoder_cpr != robot.encoder_cpr:

@@ -95,7 +95,7 @@ MIN_TRAVEL_REV = 1.0
 MIN_DUTY = 0.1
 
 
-def _check_excitation(rec: Recording) -> None:
+def check_excitation(rec: Recording) -> None:
     if np.any(rec.counts[1] != rec.counts[0]):
         # the fit starts each recording from the home keyframe, wheels still: a session
         # that starts in motion would be fitted from the wrong state
