@@ -205,7 +205,8 @@ void fw_reset(fw_state_t *fw) {
     fw->saturated[0] = fw->saturated[1] = 0;
 }
 
-/* controllers/pid.py's pid_step_float: the same operations in the same order, in f32 */
+/* controllers/pid.py's pid_step, which the twin runs on float32: the same operations in the same
+ * order, so the twin's duties are this function's to the bit (tests/test_firmware_c.py) */
 static float pid_step(const fw_config_t *c, float dt, fw_pid_t *st, float error) {
     float d, i_next, pd, hi, lo, integral, u;
     if (c->kd > 0.0f) {
