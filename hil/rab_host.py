@@ -84,6 +84,7 @@ class RabHost:
         self.client: RabClient | None = None
         self.session: SessionWriter | None = None
         self.late = 0
+        self._failed = False
         self._perf0 = time.perf_counter()
         self._wall0 = time.time()
 
@@ -117,9 +118,7 @@ class RabHost:
             return core.drive(lambda: self._loop(core, to_ticks), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
         except BaseException:
-            if self.session is not None:  # the board never answered: nothing unrepeatable to keep
-                self.session.close()
-                self.session.discard_if_silent()
+            self._failed = True
             raise
         finally:
             self._shutdown()
@@ -157,7 +156,9 @@ class RabHost:
                 self.client.set_speeds_ticks(0, 0)
             self.client.close()
         if self.session is not None:
-            self.session.close()
+            self.session.close()  # after the last `m 0 0`, which it records
+            if self._failed:  # the board never answered: nothing unrepeatable to keep
+                self.session.discard_if_silent()
 
     def _link_summary(self) -> dict[str, Any]:
         lat = sorted(x * 1e3 for x in self.client.latency_s)

@@ -297,3 +297,13 @@ def test_a_failed_connect_leaves_no_session_to_refuse(tmp_path, silent_pty):
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 1 and "no answer to HELLO" in _one_line(r.stderr), r.stderr
         assert not session.exists()
+
+
+def test_a_runs_summary_survives_a_write_that_fails_at_the_end(full_disk, capsys):
+    out = full_disk / "run"
+    assert main(["sim", "line", "--duration", "1", "--out", str(out), "--json"]) == 2
+    captured = capsys.readouterr()
+    line = _one_line(captured.err)
+    assert "--out" in line and "printed above" in line, line
+    assert json.loads(captured.out)["duration_s"] == 1.0  # the metrics, printed whole
+    assert not (out / "timeseries.csv").exists() and not (out / "metrics.json").exists()

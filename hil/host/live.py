@@ -64,6 +64,7 @@ class Host:
         prints them), beside the session file, the sinks and the summary."""
         self.scenario = scenario
         self.opt = options
+        self._failed = False  # the run raised: _shutdown may discard a silent session
         self.sinks = list(sinks)
         for s in self.sinks:
             # a sink that can spread its work (the Rerun sink) runs at most this much of it
@@ -252,11 +253,7 @@ class Host:
             return core.drive(lambda: self._loop(core), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
         except BaseException:
-            # a session the robot never spoke in holds nothing unrepeatable: it goes, so the
-            # same command may be run again without --force
-            if self.session is not None:
-                self.session.close()
-                self.session.discard_if_silent()
+            self._failed = True
             raise
         finally:
             self._shutdown()
@@ -401,7 +398,11 @@ class Host:
                     link.send(P.Command(0.0, 0.0, 0))  # stop and disarm before letting go
             link.close()
         if self.session is not None:
-            self.session.close()
+            self.session.close()  # after the stop above: the session's last frame is it
+            if self._failed:
+                # a session the robot never spoke in holds nothing unrepeatable: it goes, so
+                # the same command may be run again without --force
+                self.session.discard_if_silent()
 
     def _link_summary(self) -> dict[str, Any]:
         all_stats = [*self._old_stats, self.link.stats()]
