@@ -182,6 +182,11 @@ class Link:
                 return self._queue.popleft()
         return None
 
+    def newer_waiting(self, message_type: type[Message]) -> bool:
+        """Whether a frame of this type is queued: the host, behind, answers the newest."""
+        with self._cond:
+            return any(type(f.message) is message_type for _, f in self._queue)
+
     def mark(self, note: Callable[[], None]) -> None:
         """Forget the queued frames and call `note` (which writes a session event) with
         the reader held off, so every frame recorded after the note is one the host will

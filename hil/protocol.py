@@ -27,7 +27,7 @@ import binascii
 import struct
 import zlib
 from dataclasses import astuple, dataclass, field, fields
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 from cobs import cobs
 
@@ -154,7 +154,7 @@ class Telemetry(Message):
 
     TYPE: ClassVar[int] = 0x20
     NAME: ClassVar[str] = "TELEMETRY"
-    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<QiiffffHHHHH")
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<QiiffffHHHHHHH")
     robot_time_us: int = 0  # the robot's clock at the encoder sample
     counts_left: int = 0  # encoder counters, wrapping i32
     counts_right: int = 0
@@ -167,6 +167,14 @@ class Telemetry(Message):
     crc_failures: int = 0  # frames the robot dropped, wrapping u16
     overruns: int = 0  # bytes lost to a full receive buffer or frames it could not send
     stale_commands: int = 0  # COMMANDs ignored for an old sequence number
+    # firmware ticks run on the last applied COMMAND, this frame's own tick included (0
+    # before a session's first COMMAND; held at 65535): the tick it was applied at, which
+    # last_command_seq alone tells only to within a telemetry period. None: a session of
+    # an earlier layout, which did not report it
+    command_ticks: int | None = 0
+    # ticks the COMMAND applied before that one ran until it was superseded (0: none, or
+    # both came between the same two ticks): a late COMMAND and the next share a period
+    previous_command_ticks: int | None = 0
 
 
 @dataclass(frozen=True)
@@ -199,22 +207,40 @@ MESSAGES: dict[int, type[Message]] = {
 }
 
 
-def _layout_hash() -> int:
+def layout_hash(cut: dict[int, int] | None = None) -> int:
     """CRC-32 of every message's name, type, struct format and field names: a robot and
-    host built from different layouts see different hashes in HELLO and INFO."""
-    text = ";".join(
-        f"{m.NAME}:{m.TYPE:#04x}:{m.LAYOUT.format}:{','.join(f.name for f in fields(m))}"
-        for m in sorted(MESSAGES.values(), key=lambda m: m.TYPE)
-    )
-    return zlib.crc32(f"v{PROTOCOL_VERSION};{text}".encode())
+    host built from different layouts see different hashes in HELLO and INFO. `cut` gives
+    an earlier layout as today's with some messages shorter ({type: fields it had}), since
+    fields are only ever appended."""
+    cut = cut or {}
+    parts = []
+    for m in sorted(MESSAGES.values(), key=lambda m: m.TYPE):
+        names = [f.name for f in fields(m)][:cut.get(m.TYPE)]
+        fmt = m.LAYOUT.format[:1 + len(names)]  # one struct code a field, after the byte order
+        parts.append(f"{m.NAME}:{m.TYPE:#04x}:{fmt}:{','.join(names)}")
+    return zlib.crc32(f"v{PROTOCOL_VERSION};{';'.join(parts)}".encode())
 
 
-LAYOUT_HASH = _layout_hash()
+LAYOUT_HASH = layout_hash()
 
-#: the layouts docs/protocol.md has had, newest last: hash -> (INFO's payload bytes, what
-#: it lacked). A host meeting one names it, and so which side is the older.
+
+class EarlierLayout(NamedTuple):
+    """A layout this protocol had before this one: today's with some messages cut short."""
+
+    cut: dict[int, int]  # message type -> how many of today's fields it had
+    lacked: str  # what it lacked, for the one line a host says on meeting it
+
+    def size(self, message: type[Message]) -> int:
+        return struct.calcsize(message.LAYOUT.format[:1 + self.cut.get(message.TYPE, len(fields(message)))])
+
+
+#: the layouts docs/protocol.md has had before this one, oldest first (its table, which a
+#: test holds to this). A host meeting one on the link names it, so which side is the
+#: older; a session recorded in one replays, its missing fields None (parse_body's layout).
 EARLIER_LAYOUTS = {
-    0x3CDE434A: (30, "INFO without wheel_limit_rad_s and supply_voltage_v"),
+    0x3CDE434A: EarlierLayout({0x02: 11, 0x20: 12}, "INFO without wheel_limit_rad_s and supply_voltage_v, "
+                              "TELEMETRY without command_ticks and previous_command_ticks"),
+    0x98853A32: EarlierLayout({0x20: 12}, "TELEMETRY without command_ticks and previous_command_ticks"),
 }
 
 for _m in MESSAGES.values():
@@ -260,8 +286,10 @@ class DecoderStats:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def parse_body(body: bytes, stats: DecoderStats | None = None) -> Frame | None:
-    """A decoded frame body (header | payload | crc) into a Frame, or None (counted)."""
+def parse_body(body: bytes, stats: DecoderStats | None = None, layout: int = LAYOUT_HASH) -> Frame | None:
+    """A decoded frame body (header | payload | crc) into a Frame, or None (counted).
+    `layout` reads a recorded frame of an earlier layout (EARLIER_LAYOUTS): its fields as
+    they were, the ones appended since None."""
     s = stats if stats is not None else DecoderStats()
     if len(body) < HEADER.size + CRC.size:
         s.bad_length += 1
@@ -278,10 +306,22 @@ def parse_body(body: bytes, stats: DecoderStats | None = None) -> Frame | None:
         s.unknown_type += 1
         return None
     payload = body[HEADER.size:-2]
+    if layout != LAYOUT_HASH:
+        return _parse_earlier(body, payload, cls, seq, EARLIER_LAYOUTS[layout], s)
     if len(payload) != cls.LAYOUT.size:
         s.bad_length += 1
         return None
     return Frame(version, mtype, seq, cls.unpack(payload), bytes(body))
+
+
+def _parse_earlier(body: bytes, payload: bytes, cls: type[Message], seq: int, layout: EarlierLayout,
+                   s: DecoderStats) -> Frame | None:
+    n = layout.cut.get(cls.TYPE, len(fields(cls)))
+    if len(payload) != layout.size(cls):
+        s.bad_length += 1
+        return None
+    values = struct.unpack(cls.LAYOUT.format[:1 + n], payload)
+    return Frame(PROTOCOL_VERSION, cls.TYPE, seq, cls(*values, *(None,) * (len(fields(cls)) - n)), bytes(body))
 
 
 @dataclass

@@ -15,7 +15,7 @@
 #define LEN_COMMAND 9u
 #define LEN_SET_GAINS 12u
 #define LEN_PING 8u
-#define LEN_TELEMETRY 42u
+#define LEN_TELEMETRY 46u
 #define LEN_GAINS_ACK 15u
 #define LEN_PONG 16u
 
@@ -277,6 +277,11 @@ uint32_t fw_dropped_frames(const fw_state_t *fw) {
 
 uint32_t fw_overruns(const fw_state_t *fw) { return fw->board_overruns + fw->tx_overruns; }
 
+/* rule 6: the ticks run on the last applied COMMAND, this one included, so a host knows the
+ * tick it took effect at and not only the telemetry period; held at 65535 (5.5 min at
+ * 200 Hz, long past any watchdog) */
+static uint16_t held_u16(uint32_t n) { return (uint16_t)(n > 0xFFFFu ? 0xFFFFu : n); }
+
 int fw_send_telemetry(fw_state_t *fw, uint64_t now_us) {
     uint8_t p[LEN_TELEMETRY];
     put_u64(p, now_us);
@@ -291,6 +296,8 @@ int fw_send_telemetry(fw_state_t *fw, uint64_t now_us) {
     put_u16(p + 36, (uint16_t)fw_dropped_frames(fw));
     put_u16(p + 38, (uint16_t)fw_overruns(fw));
     put_u16(p + 40, (uint16_t)fw->stale_commands);
+    put_u16(p + 42, fw->have_last_seq ? held_u16(fw->ticks - fw->command_tick) : 0u);
+    put_u16(p + 44, fw->have_last_seq ? held_u16(fw->previous_ticks) : 0u);
     /* REJECTED reports the setpoints "since the last frame": cleared once it is out */
     if (send_frame(fw, FW_MSG_TELEMETRY, p, LEN_TELEMETRY) != 0) return -1;
     fw->rejected = 0;
@@ -377,6 +384,8 @@ static void on_command(fw_state_t *fw, uint16_t seq, const uint8_t *p, uint64_t 
             return;
         }
     }
+    /* rule 6: how long the COMMAND this one supersedes ran, within this session */
+    fw->previous_ticks = fw->have_last_seq ? fw->ticks - fw->command_tick : 0u;
     fw->last_seq = seq;
     fw->have_last_seq = 1;
     /* rule 4: a pair with a setpoint that is not finite is applied as a stop of both
@@ -392,6 +401,7 @@ static void on_command(fw_state_t *fw, uint16_t seq, const uint8_t *p, uint64_t 
     }
     if (flags & FW_ARM) fw->arm_seen = 1;
     fw->commands_applied++;
+    fw->command_tick = fw->ticks;
     fw_command(fw, wl, wr, flags, now_us);
 }
 

@@ -118,6 +118,8 @@ typedef struct {
     uint16_t telemetry_phase;    /* ticks until the next TELEMETRY, modulo telemetry_every */
     uint32_t stale_commands;
     uint32_t commands_applied;
+    uint32_t command_tick;       /* ticks at the last applied COMMAND: TELEMETRY's command_ticks */
+    uint32_t previous_ticks;     /* ticks the COMMAND before it ran: previous_command_ticks */
     uint32_t board_overruns;     /* bytes or frames the board lost (fw_overrun) */
     uint32_t tx_overruns;        /* frames that did not fit the transmit buffer */
     fw_rx_stats_t rx;

@@ -47,7 +47,8 @@ const fw_field_t fw_state_fields[] = {
     OFF(fw_state_t, watchdog_tripped), OFF(fw_state_t, saturated), OFF(fw_state_t, streaming),
     OFF(fw_state_t, have_last_seq), OFF(fw_state_t, rejected), OFF(fw_state_t, arm_seen),
     OFF(fw_state_t, last_seq), OFF(fw_state_t, tx_seq), OFF(fw_state_t, telemetry_phase),
-    OFF(fw_state_t, stale_commands), OFF(fw_state_t, commands_applied), OFF(fw_state_t, board_overruns),
+    OFF(fw_state_t, stale_commands), OFF(fw_state_t, commands_applied), OFF(fw_state_t, command_tick), OFF(fw_state_t, previous_ticks),
+    OFF(fw_state_t, board_overruns),
     OFF(fw_state_t, tx_overruns), OFF(fw_state_t, rx), OFF(fw_state_t, run), OFF(fw_state_t, run_len),
     OFF(fw_state_t, discarding), OFF(fw_state_t, tx), OFF(fw_state_t, tx_head), OFF(fw_state_t, tx_count),
     {NULL, 0}};

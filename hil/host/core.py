@@ -65,10 +65,12 @@ class LinkFailure(TwinError):
 
 
 def firmware_settings(info: protocol.Info) -> dict[str, Any]:
-    """What the robot's INFO says of its firmware, as `[firmware]` keys of the paper's kind."""
-    return {"encoder_cpr": info.encoder_cpr, "rate_hz": float(info.firmware_rate_hz),
+    """What the robot's INFO says of its firmware, as `[firmware]` keys of the paper's kind
+    (the supply left to the robot file where an INFO of the first layout did not say it)."""
+    said = {"encoder_cpr": info.encoder_cpr, "rate_hz": float(info.firmware_rate_hz),
             "watchdog_s": max(info.watchdog_ms, 1) / 1e3, "kp": info.kp, "ki": info.ki, "kd": info.kd,
             "supply_voltage_v": info.supply_voltage_v}
+    return {k: v for k, v in said.items() if v is not None}
 
 
 @dataclass(frozen=True)
@@ -109,12 +111,14 @@ class RobotSample(NamedTuple):
     armed: bool = True
     seq: int | None = None  # the frame's sequence number (None: a dialect without one)
     command_seq: int | None = None  # the last COMMAND the robot reports applying
+    command_ticks: int | None = None  # the ticks the robot has run on it, this sample's included
+    previous_command_ticks: int | None = None  # the ticks the COMMAND before it ran
 
     @classmethod
     def from_telemetry(cls, tel: protocol.Telemetry, seq: int | None = None) -> RobotSample:
         return cls(tel.robot_time_us * 1e-6, tel.counts_left, tel.counts_right, tel.w_left, tel.w_right,
                    tel.duty_left, tel.duty_right, tel.status, bool(tel.status & protocol.STATUS_ARMED), seq,
-                   tel.last_command_seq)
+                   tel.last_command_seq, tel.command_ticks, tel.previous_command_ticks)
 
 
 def f32_round(x: float) -> float:
@@ -175,6 +179,12 @@ class HostCore:
             self.shadow = Plant(srobot, make_firmware(cfg.firmware), seed=sc.seed)
             self.shadow.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
             self._shadow_ticks = 0
+        #: where a rebooted robot's firmware started again, in reference time: the shadow's
+        #: restarts there too, with the gains the robot boots with (INFO's, before any SET_GAINS),
+        #: and is put back on the robot's odometry (`_resync_shadow`)
+        self._robot_booted_at: float | None = None
+        self._resync = False
+        self._boot_gains = (cfg.firmware.kp, cfg.firmware.ki, cfg.firmware.kd)
         self.record = RunRecord.empty(
             sc, n, columns=HIL_COLUMNS, timestep_s=cfg.timestep_s, firmware_rate_hz=cfg.firmware_rate_hz,
             control_rate_hz=cfg.control_rate_hz, gains=cfg.gains(), limits=cfg.limits,
@@ -196,8 +206,8 @@ class HostCore:
         self.clock_events: list[dict[str, Any]] = []
         #: why the run cannot go on (a clock that keeps jumping), or None
         self.failure: str | None = None
-        #: the COMMANDs on the wire, by sequence number: (w_left, w_right), for the shadow
-        self._sent: dict[int, tuple[float, float]] = {}
+        #: the COMMANDs on the wire, by sequence number: (w_left, w_right, flags), for the shadow
+        self._sent: dict[int, tuple[float, float, int]] = {}
         self._shadow_seq: int | None = None
         self.state: ControlState | None = None
         q = self.robot
@@ -223,7 +233,7 @@ class HostCore:
             self._sent.clear()
             self._shadow_seq = None
         elif isinstance(message, protocol.Command):
-            self._sent[seq] = (message.w_left, message.w_right) if message.flags & protocol.ENABLE else (0.0, 0.0)
+            self._sent[seq] = (message.w_left, message.w_right, message.flags)
             if len(self._sent) > 512:  # a robot reports within a few periods; keep a few seconds
                 del self._sent[next(iter(self._sent))]
 
@@ -301,7 +311,9 @@ class HostCore:
             wl, wr = self.setpoints(t)
             rec = rec._replace(wL_cmd=wl, wR_cmd=wr)
         self._mirror(rec.x, rec.y, rec.theta, smp.counts_left * k, smp.counts_right * k)
-        sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd, smp.command_seq)
+        sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd, smp)
+        if self._resync:
+            sx, sy, sth = self._resync_shadow(rec, smp, (sx, sy), scl, scr)
         dcl = count_delta(scl, smp.counts_left) if scl is not None else math.nan
         dcr = count_delta(scr, smp.counts_right) if scr is not None else math.nan
         extra = HilExtra(smp.time_s, self.wall_t0 + host_time_s, float(smp.status),
@@ -360,6 +372,8 @@ class HostCore:
         if rebased:
             self.state = self.state._replace(counts_left=smp.counts_left, counts_right=smp.counts_right)
             self._count0 = (self._count0[0] - dl, self._count0[1] - dr)
+            self._robot_booted_at = t_new - smp.time_s  # its clock counts from its boot
+            self._resync = self.shadow is not None
         self._last = smp
         self.clock_events.append({
             "kind": "clock_jump", "robot_time_s": smp.time_s, "previous_robot_time_s": last.time_s,
@@ -375,29 +389,45 @@ class HostCore:
         qp[self._ql], qp[self._qr] = ql, qr
         mujoco.mj_kinematics(self.model, self.data)
 
-    def _advance_shadow(self, t: float, wl: float, wr: float, command_seq: int | None = None) -> tuple:
+    def _advance_shadow(self, t: float, wl: float, wr: float, smp: RobotSample) -> tuple:
         """Step the shadow to the robot's sample at t, its setpoints changing at the tick the
         robot's did. TELEMETRY says which COMMAND the robot last applied
-        (`last_command_seq`), once a telemetry period: a COMMAND first reported by the frame
-        of t was applied at one of the ticks since the last frame, and the shadow applies it
-        at the first of them, where a COMMAND on time lands (the robot's tick at t ran after
-        the frame before it was answered). So a COMMAND late by a period or more, or lost,
-        is late or lost in the shadow too; one late by less than a period (with two firmware
-        ticks a telemetry period, by one tick) cannot be told from one on time.
-        Without that word (a passive host, a dialect with no sequence numbers) a setpoint
-        takes effect at the tick after the TELEMETRY it answers."""
+        (`last_command_seq`), how many ticks it has run on it, this sample's tick included
+        (`command_ticks`), and how many the COMMAND before it ran (`previous_command_ticks`):
+        the shadow applies each before the tick the robot first ran it at, however late it
+        came. A late COMMAND and the next one that share a telemetry period are both
+        applied where they were, so the shadow is exact while at most two COMMANDs land in
+        one period; a COMMAND lost is lost in the shadow too. A session of an earlier
+        layout, without the ticks: the shadow applies a newly reported COMMAND at the
+        first tick since the last frame, where one on time lands. Without either word (a
+        passive host, a dialect with no sequence numbers) a setpoint takes effect at the
+        tick after the TELEMETRY it answers."""
         sh = self.shadow
         if sh is None:
             return (*(math.nan,) * 5, None, None)
         dt = sh.firmware_period_s
         fw = sh.firmware
-        aligned = command_seq is not None and self.start_on_armed
-        if aligned and command_seq != self._shadow_seq and command_seq in self._sent:
-            self._shadow_seq = command_seq
-            fw.command(*self._sent[command_seq], now_s=self._shadow_ticks * dt)
-        while self._shadow_ticks * dt < t - 1e-9:
-            sh.tick()
-            self._shadow_ticks += 1
+        if self._robot_booted_at is not None:
+            # the robot rebooted: its firmware started afresh (disarmed, the PIDs cleared,
+            # the boot gains), and so does the shadow's, at that tick
+            self._shadow_to(self._robot_booted_at)
+            self._robot_booted_at = None
+            fw.reset()
+            fw.set_gains(*self._boot_gains)
+        seq, ticks = smp.command_seq, smp.command_ticks
+        aligned = seq is not None and self.start_on_armed
+        if aligned and seq != self._shadow_seq and seq in self._sent:
+            if ticks:  # the tick at t ran it as its command_ticks-th
+                first = t - (ticks - 1) * dt
+                before = self._command_before(seq)
+                if smp.previous_command_ticks and before is not None and before != self._shadow_seq:
+                    # the one before it, never reported: superseded within the period
+                    self._shadow_to(first - smp.previous_command_ticks * dt)
+                    self._shadow_command(self._sent[before])
+                self._shadow_to(first)
+            self._shadow_command(self._sent[seq])
+            self._shadow_seq = seq
+        self._shadow_to(t)
         sx, sy, sth = sh.true_pose()  # the state the robot's encoders sampled at t
         if self._shadow_ticks * dt < t + 1e-9:  # the robot's tick at t
             sh.tick()
@@ -407,6 +437,46 @@ class HostCore:
         if not aligned:
             fw.command(wl, wr, now_s=t)
         return sx, sy, sth, swl, swr, scl, scr
+
+    def _resync_shadow(self, rec, smp: RobotSample, was: tuple[float, float], scl: int, scr: int) -> tuple:
+        """After a reboot, the shadow goes on from the robot's odometry and its counters:
+        what the wheels turned while the robot's counters restarted is lost to odometry
+        (not to the shadow), and would stand as a divergence for the rest of the run. The
+        clock event says how far apart they were."""
+        self._resync = False
+        self.shadow.place(rec.x, rec.y, rec.theta)
+        self._count0 = (float(count_delta(scl, smp.counts_left)), float(count_delta(scr, smp.counts_right)))
+        apart = math.hypot(was[0] - rec.x, was[1] - rec.y)
+        for e in self.clock_events:
+            if e["kind"] == "clock_jump":
+                e["text"] += f"; the shadow, {apart * 1e3:.1f} mm from it, goes on from there"
+        return rec.x, rec.y, rec.theta
+
+    def _shadow_to(self, t: float) -> None:
+        """Run the shadow's ticks before t."""
+        sh, dt = self.shadow, self.shadow.firmware_period_s
+        while self._shadow_ticks * dt < t - 1e-9:
+            sh.tick()
+            self._shadow_ticks += 1
+
+    def _command_before(self, seq: int) -> int | None:
+        """The sequence number of the last COMMAND sent before `seq` (the host numbers every
+        frame it sends in one count, so it need not be seq - 1), or None."""
+        for back in range(1, 64):
+            s = (seq - back) & 0xFFFF
+            if s in self._sent:
+                return s
+        return None
+
+    def _shadow_command(self, sent: tuple[float, float, int]) -> None:
+        """A COMMAND into the shadow's firmware as the robot took it: its flags too, so a
+        shadow whose watchdog tripped stays stopped until the host's ARM, as the robot
+        does. The first COMMAND the shadow applies arms it: the robot was armed at the
+        sample the shadow starts from."""
+        wl, wr, flags = sent
+        self.shadow.firmware.command(wl, wr, now_s=self._shadow_ticks * self.shadow.firmware_period_s,
+                                     arm=bool(flags & protocol.ARM) or self._shadow_seq is None,
+                                     enable=bool(flags & protocol.ENABLE))
 
     def drive(self, loop: Callable[[], None], *, sinks: Sequence, wall0: float,
               link: Callable[[], dict[str, Any]]) -> Result:

@@ -38,7 +38,7 @@ def layout_mismatch(robot_hash: int, info_bytes: int, firmware: str | None = Non
     theirs = f"layout hash {robot_hash:#010x} ({info_bytes}-byte INFO{f', firmware {firmware}' if firmware else ''})"
     earlier = protocol.EARLIER_LAYOUTS.get(robot_hash)
     if earlier is not None:
-        return (f"the robot speaks an earlier protocol layout than this host: {theirs}, {earlier[1]}, against "
+        return (f"the robot speaks an earlier protocol layout than this host: {theirs}, {earlier.lacked}, against "
                 f"{mine}; reflash the robot with this version's firmware/core, or run the host of its version")
     return (f"the robot speaks another protocol layout: {theirs} against {mine}, neither in this host's table "
             "of earlier layouts, so the robot's is likely the newer: update this host, or reflash the robot "
@@ -311,7 +311,10 @@ class Host:
                 if w.arm_pending and isinstance(m, protocol.Telemetry) and time.perf_counter() - w.last_arm_sent > 0.05:
                     self._send_arm(w)  # the first one may have been lost
                 continue
-            if not opt.passive:
+            if not opt.passive and not self.link.newer_waiting(protocol.Telemetry):
+                # a host behind answers only the newest TELEMETRY: the robot would apply the
+                # older answers and their successor within one period, each for a tick or
+                # none, where the shadow cannot tell which (docs/protocol.md, rule 6)
                 flags = protocol.ENABLE | (protocol.ARM if w.arm_pending else 0)
                 try:
                     self.link.send(protocol.Command(out[0], out[1], flags))

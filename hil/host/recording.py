@@ -35,7 +35,7 @@ def recording_from_session(path: Path) -> tuple[Recording, Scenario]:
     try:
         check_our_protocol(path, meta, what="twin calibrate")
         scenario = scenario_from_meta(meta)
-        frames = parsed_frames(records)
+        frames = parsed_frames(records, meta)
         info = first_info(path, frames)
     except SessionError as e:
         raise CalibrationError(str(e)) from None

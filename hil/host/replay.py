@@ -38,13 +38,14 @@ def scenario_from_meta(meta: dict, robot: str | None = None) -> Scenario:
         raise SessionError(f"the session's scenario is not valid here: {e}") from None
 
 
-def parsed_frames(records) -> list[tuple[int, float, object]]:
-    """The session's records with each RX and TX body parsed into a Frame (bodies that do
-    not parse left out) and events kept as they are."""
+def parsed_frames(records, meta: dict) -> list[tuple[int, float, object]]:
+    """The session's records with each RX and TX body parsed into a Frame in the layout it
+    was recorded in (bodies that do not parse left out) and events kept as they are."""
     frames = []
+    layout = meta.get("layout_hash", protocol.LAYOUT_HASH)
     for kind, t, data in records:
         if kind in (RX, TX):
-            f = protocol.parse_body(data)
+            f = protocol.parse_body(data, layout=layout)
             if f is not None:
                 frames.append((kind, t, f))
         elif kind == EVENT:
@@ -53,14 +54,20 @@ def parsed_frames(records) -> list[tuple[int, float, object]]:
 
 
 def check_our_protocol(path: Path, meta: dict, *, what: str) -> None:
-    """SessionError unless the session was recorded in this host's protocol and layout;
-    `what` names the command for a ROSArduinoBridge session it cannot read."""
+    """SessionError unless the session was recorded in this host's protocol, in its layout
+    or an earlier one (hil.protocol.EARLIER_LAYOUTS); `what` names the command for a
+    ROSArduinoBridge session it cannot read."""
     if meta.get("dialect") == "ros_arduino_bridge":
         raise SessionError(f"{path} is a ROSArduinoBridge session: {what} needs a session of this project's "
                            "protocol (ROSArduinoBridge reports counts, not the duty the robot applied)")
-    if meta.get("protocol_version") != protocol.PROTOCOL_VERSION or meta.get("layout_hash") != protocol.LAYOUT_HASH:
+    layout = meta.get("layout_hash")
+    if meta.get("protocol_version") != protocol.PROTOCOL_VERSION or (
+            layout != protocol.LAYOUT_HASH and layout not in protocol.EARLIER_LAYOUTS):
+        shown = f"{layout:#010x}" if isinstance(layout, int) else repr(layout)
         raise SessionError(f"{path} was recorded with protocol version {meta.get('protocol_version')} "
-                           f"(layout {meta.get('layout_hash')}); this twin reads version {protocol.PROTOCOL_VERSION}")
+                           f"(layout {shown}); this twin reads version {protocol.PROTOCOL_VERSION}, layout "
+                           f"{protocol.LAYOUT_HASH:#010x} and the earlier ones of docs/protocol.md: a newer "
+                           "twin's session, to replay with that twin")
 
 
 def first_info(path: Path, frames) -> protocol.Info:
@@ -79,7 +86,7 @@ def replay(path: Path, *, sinks=(), robot: str | None = None) -> tuple[HostCore,
         return _replay_text(path, meta, records, truncated, sinks, robot)
     check_our_protocol(path, meta, what="twin replay")
     scenario = scenario_from_meta(meta, robot)
-    frames = parsed_frames(records)
+    frames = parsed_frames(records, meta)
     info = first_info(path, frames)
     setpoints = None
     if meta.get("excite"):  # the characterisation routine it drove, rebuilt from its header

@@ -218,6 +218,9 @@ class Emulator:
         self.counters = _Counters()
         self.streaming = False
         self.last_cmd_seq: int | None = None
+        self.ticks = 0  # PID ticks run, as the C core's fw->ticks
+        self.command_tick = 0  # ticks at the last applied COMMAND (TELEMETRY's command_ticks)
+        self.previous_ticks = 0  # ticks the COMMAND before it ran (previous_command_ticks)
         self.armed_at_s: float | None = None
         self._was_armed = False
         self._stop = False
@@ -262,11 +265,7 @@ class Emulator:
             self._service_port(t)
             if self._stop:
                 break
-            self.plant.tick()
-            self._log_transitions(t)
-            self._robot_faults(t)
-            if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
-                self._send_telemetry(t)
+            self.tick(t, k)
             self._flush_delayed()
             k += 1
             target = start + k * wall_per_tick
@@ -284,6 +283,16 @@ class Emulator:
         self.firmware.command(0.0, 0.0, now_s=self.t, enable=False)
         self.port.close()
         return self.port.injected
+
+    def tick(self, t: float, k: int) -> None:
+        """The robot's k-th PID tick, at t: the firmware and the plant, the faults due, and
+        TELEMETRY on telemetry ticks, right after the tick (rule 5)."""
+        self.plant.tick()
+        self.ticks += 1
+        self._log_transitions(t)
+        self._robot_faults(t)
+        if self.streaming and k % self.ticks_per_telemetry == 0 and self.port_gone_at is None:
+            self._send_telemetry(t)
 
     def _log_transitions(self, t: float) -> None:
         """One stderr line when the motors arm or stop, and why: a robot's serial console."""
@@ -376,7 +385,9 @@ class Emulator:
             if not protocol.seq_newer(frame.seq, self.last_cmd_seq):
                 self.counters.stale += 1
                 return
+            self.previous_ticks = 0 if self.last_cmd_seq is None else self.ticks - self.command_tick
             self.last_cmd_seq = frame.seq
+            self.command_tick = self.ticks
             wl, wr = m.w_left, m.w_right
             if not (math.isfinite(wl) and math.isfinite(wr)):
                 self.counters.rejected = True
@@ -450,6 +461,8 @@ class Emulator:
             w_left=fw.measured_rad_s[0], w_right=fw.measured_rad_s[1], duty_left=fw.duty[0], duty_right=fw.duty[1],
             last_command_seq=self.last_cmd_seq or 0, status=status, crc_failures=c.crc_failures & 0xFFFF,
             overruns=c.overruns & 0xFFFF, stale_commands=c.stale & 0xFFFF,
+            command_ticks=0 if self.last_cmd_seq is None else min(self.ticks - self.command_tick, 0xFFFF),
+            previous_command_ticks=0 if self.last_cmd_seq is None else min(self.previous_ticks, 0xFFFF),
         )
         self.port.injected.telemetry_sent += 1
         self._out(protocol.encode(msg, self.seq.take()))

@@ -50,7 +50,11 @@ def test_simavr_cycle_counts_keep_the_papers_rates_with_room(tmp_path, record_pr
     line = re.sub(r"\x1b\[[0-9;]*m", "", out)  # simavr colours its UART's output
     fig = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", line)}
     record_property("simavr_cycles", fig)
-    assert fig["armed"] == 1 and fig["telemetry_bytes"] == 51  # the harness ran the real path
+    # the harness ran the real path: a TELEMETRY on the wire is header, payload and CRC,
+    # one COBS code byte and two delimiters
+    from hil import protocol
+
+    assert fig["armed"] == 1 and fig["telemetry_bytes"] == protocol.Telemetry.LAYOUT.size + 9
     period = F_CPU / 200  # the paper's 200 Hz firmware, 100 Hz telemetry
     per_telemetry = fig["telemetry"] + fig["rx_command"]
     load = (200 * fig["tick_pi_max"] + 100 * per_telemetry) / F_CPU

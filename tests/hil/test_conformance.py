@@ -99,12 +99,9 @@ class PyRobot:
                 self._pending.clear()
                 select.select([emu.port.fd], [], [], 1.0)  # the bytes have crossed the pty
             emu.t = t
-            # Emulator.run's tick body: the port, the plant, TELEMETRY on telemetry ticks
+            # Emulator.run's loop turn: the port, then the tick (faults and TELEMETRY in it)
             emu._service_port(t)
-            emu.plant.tick()
-            emu._robot_faults(t)  # a reboot(), when asked for
-            if emu.streaming and self.k % emu.ticks_per_telemetry == 0:
-                emu._send_telemetry(t)
+            emu.tick(t, self.k)
             self._drain(0.0)
             self.k += 1
 
@@ -189,6 +186,68 @@ def r_last_command_seq_zero_before_any_command(robot):
     hello(robot)
     robot.step(EVERY)
     assert telemetry(robot)[-1].last_command_seq == 0
+
+
+def r_command_ticks(robot):
+    """“Each TELEMETRY's command_ticks is the number of PID ticks that have run since the
+    last COMMAND was applied, the tick this frame samples included ... previous_command_ticks
+    is the number of ticks the COMMAND applied before it ran until it was superseded: 0 when
+    both came between the same two ticks. Both are 0 until the session's first COMMAND is
+    applied”"""
+    hello(robot)
+    robot.step(2 * EVERY)
+    before = [t.command_ticks for t in telemetry(robot)]
+    assert before == [0, 0], before
+
+    def ticks_since(first_s: float) -> list[tuple[int, int]]:
+        return [(t.command_ticks, round((t.robot_time_us * 1e-6 - first_s) / DT) + 1) for t in telemetry(robot)]
+
+    first = robot.k * DT  # the COMMAND is applied before this tick, the next one
+    _cmd(robot, 1.0, 1.0, protocol.ENABLE | protocol.ARM, 5)
+    robot.step(3 * EVERY)
+    got = ticks_since(first)
+    assert len(got) == 3 and all(a == b for a, b in got) and got[0][0] in (1, 2), got
+    _cmd(robot, 1.0, 1.0, protocol.ENABLE, 5)  # stale: not applied, the count goes on
+    robot.step(EVERY)
+    assert all(a == b for a, b in ticks_since(first))
+    assert all(t.previous_command_ticks == 0 for t in telemetry(robot))  # none before it
+    ran = robot.k - round(first / DT)  # the ticks COMMAND 5 has run when 6 comes
+    first = robot.k * DT
+    _cmd(robot, 0.5, 0.5, protocol.ENABLE, 6)
+    robot.step(2 * EVERY)
+    tel = telemetry(robot)
+    assert all(a == b for a, b in ticks_since(first)) and {t.previous_command_ticks for t in tel} == {ran}
+    # two COMMANDs between the same two ticks: the first ran on none
+    first = robot.k * DT
+    _cmd(robot, 0.25, 0.25, protocol.ENABLE, 7)
+    _cmd(robot, 0.5, 0.5, protocol.ENABLE, 8)
+    robot.step(EVERY)
+    tel = telemetry(robot)
+    assert tel[-1].last_command_seq == 8 and tel[-1].previous_command_ticks == 0
+    assert all(a == b for a, b in ticks_since(first))
+    hello(robot)  # a new session: no COMMAND of it yet
+    robot.step(EVERY)
+    tel = telemetry(robot)
+    assert tel[-1].command_ticks == 0 and tel[-1].previous_command_ticks == 0
+    _cmd(robot, 0.5, 0.5, protocol.ENABLE, 1)  # the session's first: none before it in the session
+    robot.step(EVERY)
+    tel = telemetry(robot)
+    assert tel[-1].last_command_seq == 1 and tel[-1].command_ticks > 0 and tel[-1].previous_command_ticks == 0
+
+
+def test_command_ticks_hold_at_65535():
+    """“it stays at 65535 once it gets there”, on the C core (the emulator's is min())."""
+    robot = CRobot()
+    hello(robot)
+    _cmd(robot, 0.0, 0.0, protocol.ENABLE, 1)
+    robot.step(65534)
+    robot.received()
+    robot.step(EVERY * 3)
+    got = [t.command_ticks for t in telemetry(robot)]
+    assert got == [65535] * 3, got
+    _cmd(robot, 0.0, 0.0, protocol.ENABLE, 2)
+    robot.step(EVERY * 2)
+    assert [t.previous_command_ticks for t in telemetry(robot)] == [65535] * 2
 
 
 def r_streaming_every_n_ticks_with_the_ticks_time(robot):
@@ -617,7 +676,7 @@ def r_reset_starts_afresh(robot):
 
 
 RULES = [r_frames_before_hello_none, r_hello_info, r_hello_hash_not_checked,
-         r_last_command_seq_zero_before_any_command, r_streaming_every_n_ticks_with_the_ticks_time,
+         r_last_command_seq_zero_before_any_command, r_command_ticks, r_streaming_every_n_ticks_with_the_ticks_time,
          r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
          r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
          r_hello_resets_the_window, r_watchdog, r_watchdog_only_while_armed, r_stale_does_not_feed_the_watchdog,

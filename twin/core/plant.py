@@ -182,6 +182,17 @@ class Plant:
         # timer tick at time 0 (which then measures speed 0)
         self.firmware.tick(self.read_counts(0), self.read_counts(1), now_s=0.0)
 
+    def place(self, x: float, y: float, theta: float) -> None:
+        """Move one robot's chassis to a pose on the floor, its wheels and its motion kept:
+        a shadow put back on the robot's own pose (after a reboot lost the robot's counts)."""
+        assert self.n is None, "place() moves one robot"
+        q0, qp = self._q0, self.qpos
+        qp[q0], qp[q0 + 1] = x, y
+        qp[q0 + 3], qp[q0 + 4], qp[q0 + 5], qp[q0 + 6] = math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)
+        mujoco.mj_kinematics(self.model, self.data)
+        self._theta = theta
+        self._yaw_prev = math.atan2(math.sin(theta), math.cos(theta))
+
     def read_counts(self, side: int) -> Any:
         """The quadrature counter of one wheel now (with encoder noise, if a disturbance adds it)."""
         if self.n is None:
