@@ -2,16 +2,19 @@
 
     with SessionWriter(Path("runs/s.twinsession"), meta={...}) as w:
         w.rx(t, frame.body); w.tx(t, body); w.event(t, {"kind": "gap", ...})
-    meta, records, truncated = read_session(Path("runs/s.twinsession"))
+        w.end(t, "completed")
+    meta, records, torn = read_session(Path("runs/s.twinsession"))
 
-Layout: the line `TWIN-SESSION 1\\n`, then records, each `kind u8 | t f64 | length u32 |
+Layout: the line `TWIN-SESSION 2\\n`, then records, each `kind u8 | t f64 | length u32 |
 data`, little-endian; `t` is host time in seconds since the session began
 (`time.perf_counter` based), `data` is a frame body (header | payload | crc, as on the
-wire before COBS) for RX and TX, or UTF-8 JSON for META and EVENT. The first record is
-META. Each record is written with one `write` and flushed, so after a crash or an unplug
-the file is readable up to its last whole record; a torn final record is reported
-(`truncated`) and ignored. Thread-safe: the link's reader thread writes RX records while
-the host loop writes TX ones.
+wire before COBS) for RX and TX, or UTF-8 JSON for META, EVENT and END. The first record
+is META; the last is END, which says how the run ended (`OUTCOMES`). Each record is
+written with one `write` and flushed, so after a crash, a kill -9 or an unplug the file
+is readable up to its last whole record. A file without its END record is torn, wherever
+it was cut (mid-record or between two records), and reads as far as it goes. Format 1,
+which had no END record, is read too: torn there means cut inside a record.
+Thread-safe: the link's reader thread writes RX records while the host loop writes TX ones.
 """
 
 from __future__ import annotations
@@ -22,10 +25,19 @@ import threading
 from pathlib import Path
 from typing import Any
 
-MAGIC = b"TWIN-SESSION 1\n"
+MAGIC = b"TWIN-SESSION 2\n"
+FORMAT_1 = b"TWIN-SESSION 1\n"  # before END records: still read
 RECORD = struct.Struct("<BdI")
-META, RX, TX, EVENT = 1, 2, 3, 4
-KINDS = {META: "meta", RX: "rx", TX: "tx", EVENT: "event"}
+META, RX, TX, EVENT, END = 1, 2, 3, 4, 5
+KINDS = {META: "meta", RX: "rx", TX: "tx", EVENT: "event", END: "end"}
+#: how a run ended, as its END record says
+OUTCOMES = {
+    "completed": "the run completed",
+    "interrupted": "the run was interrupted (Ctrl-C or a signal)",
+    "link_lost": "the link to the robot was lost",
+    "refused": "the run was refused (bad input, or a robot it cannot drive)",
+    "failed": "the host failed",
+}
 MAX_RECORD = 1 << 20
 
 
@@ -66,6 +78,11 @@ class SessionWriter:
     def tx(self, t: float, body: bytes) -> None:
         self._write(TX, t, body)
 
+    def end(self, t: float, outcome: str, text: str = "") -> None:
+        """The last record: how the run ended (a key of OUTCOMES) and why, in a line."""
+        assert outcome in OUTCOMES, outcome
+        self._write(END, t, json.dumps({"outcome": outcome, "text": text}).encode())
+
     def event(self, t: float, what: dict[str, Any]) -> None:
         self._write(EVENT, t, json.dumps(what).encode())
 
@@ -82,14 +99,15 @@ class SessionWriter:
 
 
 def read_session(path: Path) -> tuple[dict[str, Any], list[tuple[int, float, bytes | dict]], bool]:
-    """(meta, [(kind, t, data)], truncated). Raises SessionError on a file that is not a
-    session of this format."""
+    """(meta, [(kind, t, data)], torn), END among the records where the file has it.
+    Raises SessionError on a file that is not a session of a format this twin reads."""
     path = Path(path)
     try:
         raw = path.read_bytes()
     except OSError as e:
         raise SessionError(f"cannot read session file {path}: {e.strerror}") from None
-    if not raw.startswith(MAGIC):
+    has_end = raw.startswith(MAGIC)
+    if not (has_end or raw.startswith(FORMAT_1)):
         if raw.startswith(b"TWIN-SESSION "):
             version = raw.split(b"\n", 1)[0].decode(errors="replace")
             raise SessionError(f"{path} is a session of another format ({version!r}); this twin reads "
@@ -110,7 +128,7 @@ def read_session(path: Path) -> tuple[dict[str, Any], list[tuple[int, float, byt
             truncated = True
             break
         data = raw[start:end]
-        if kind in (META, EVENT):
+        if kind in (META, EVENT, END):
             try:
                 records.append((kind, t, json.loads(data)))
             except ValueError:
@@ -122,4 +140,11 @@ def read_session(path: Path) -> tuple[dict[str, Any], list[tuple[int, float, byt
         raise SessionError(f"{path} has no session header record")
     meta = records[0][2]
     assert isinstance(meta, dict)
+    if has_end and records[-1][0] != END:
+        truncated = True  # cut between two records: still torn, as its END never came
     return meta, records[1:], truncated
+
+
+def outcome(records) -> dict[str, Any] | None:
+    """The END record's {"outcome", "text"}, or None (a torn file, or format 1)."""
+    return records[-1][2] if records and records[-1][0] == END else None

@@ -38,10 +38,12 @@ from hil.host.core import (
     LinkFailure,
     RobotLink,
     RobotSample,
+    end_session,
     f32_round,
     firmware_settings,
 )
 from hil.host.live import SINK_STEP_BUDGET_S, Host, HostOptions
 
 __all__ = ["HIL_COLUMNS", "HIL_EXTRA", "NAN", "SINK_STEP_BUDGET_S", "HilExtra", "HilInputError", "Host", "HostCore",
-           "HostOptions", "LinkFailure", "RobotLink", "RobotSample", "f32_round", "firmware_settings"]
+           "HostOptions", "LinkFailure", "RobotLink", "RobotSample", "end_session", "f32_round",
+           "firmware_settings"]

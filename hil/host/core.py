@@ -64,6 +64,30 @@ class LinkFailure(TwinError):
     exit_code = 1
 
 
+def end_session(session, raised: BaseException | None) -> None:
+    """A host's session file finished: its END record says how the run ended (from the
+    exception it raised, or none), then the file closes, after the host's last stop
+    COMMAND so that its last frame is that. A run that failed before the robot said
+    anything leaves no file: it holds nothing unrepeatable, and the same command may be
+    run again without --force."""
+    if raised is None:
+        outcome, text = "completed", ""
+    else:
+        text = str(raised).strip().splitlines()[0] if str(raised).strip() else type(raised).__name__
+        if isinstance(raised, KeyboardInterrupt):
+            outcome, text = "interrupted", type(raised).__name__
+        elif isinstance(raised, LinkFailure):
+            outcome = "link_lost"
+        elif isinstance(raised, TwinError):
+            outcome = "refused"
+        else:
+            outcome = "failed"
+    session.end(time.perf_counter(), outcome, text)
+    session.close()
+    if raised is not None:
+        session.discard_if_silent()
+
+
 def firmware_settings(info: protocol.Info) -> dict[str, Any]:
     """What the robot's INFO says of its firmware, as `[firmware]` keys of the paper's kind
     (the supply left to the robot file where an INFO of the first layout did not say it)."""

@@ -19,7 +19,7 @@ from typing import Any
 import serial
 
 from hil import protocol
-from hil.host.core import HilInputError, HostCore, LinkFailure
+from hil.host.core import HilInputError, HostCore, LinkFailure, end_session
 from hil.link import Link, LinkError
 from hil.session import SessionWriter
 from hil.sniff import BAUDS, PROBE_TEXT, dialect_hint, looks_like
@@ -81,7 +81,7 @@ class Host:
         prints them), beside the session file, the sinks and the summary."""
         self.scenario = scenario
         self.opt = options
-        self._failed = False  # the run raised: _shutdown may discard a silent session
+        self._raised: BaseException | None = None  # what ended the run, for the session's END
         self.sinks = list(sinks)
         for s in self.sinks:
             # a sink that can spread its work (the Rerun sink) runs at most this much of it
@@ -270,8 +270,8 @@ class Host:
             self._ping(5)
             return core.drive(lambda: self._loop(core), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
-        except BaseException:
-            self._failed = True
+        except BaseException as e:
+            self._raised = e
             raise
         finally:
             self._shutdown()
@@ -419,11 +419,7 @@ class Host:
                     link.send(protocol.Command(0.0, 0.0, 0))  # stop and disarm before letting go
             link.close()
         if self.session is not None:
-            self.session.close()  # after the stop above: the session's last frame is it
-            if self._failed:
-                # a session the robot never spoke in holds nothing unrepeatable: it goes, so
-                # the same command may be run again without --force
-                self.session.discard_if_silent()
+            end_session(self.session, self._raised)  # after the stop above
 
     def _link_summary(self) -> dict[str, Any]:
         all_stats = [*self._old_stats, self.link.stats()]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from hil.host import HilInputError, HostCore, LinkFailure, RobotLink, RobotSample
+from hil.host import HilInputError, HostCore, LinkFailure, RobotLink, RobotSample, end_session
 from hil.host.rab_client import RabClient
 from hil.session import SessionWriter
 from twin.core.config import resolve
@@ -83,7 +83,7 @@ class RabHost:
         self.client: RabClient | None = None
         self.session: SessionWriter | None = None
         self.late = 0
-        self._failed = False
+        self._raised: BaseException | None = None  # what ended the run, for the session's END
         self._perf0 = time.perf_counter()
         self._wall0 = time.time()
 
@@ -116,8 +116,8 @@ class RabHost:
             to_ticks = SpeedToTicks(fw.encoder_cpr, fw.frame_s, carry=fw.host_carry)
             return core.drive(lambda: self._loop(core, to_ticks), sinks=self.sinks, wall0=self._perf0,
                               link=self._link_summary)
-        except BaseException:
-            self._failed = True
+        except BaseException as e:
+            self._raised = e
             raise
         finally:
             self._shutdown()
@@ -155,9 +155,7 @@ class RabHost:
                 self.client.set_speeds_ticks(0, 0)
             self.client.close()
         if self.session is not None:
-            self.session.close()  # after the last `m 0 0`, which it records
-            if self._failed:  # the board never answered: nothing unrepeatable to keep
-                self.session.discard_if_silent()
+            end_session(self.session, self._raised)  # after the last `m 0 0`, which it records
 
     def _link_summary(self) -> dict[str, Any]:
         lat = sorted(x * 1e3 for x in self.client.latency_s)

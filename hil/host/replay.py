@@ -18,7 +18,7 @@ from pathlib import Path
 
 from hil import protocol
 from hil.host import HostCore
-from hil.session import EVENT, RX, TX, SessionError, read_session
+from hil.session import EVENT, RX, TX, SessionError, outcome, read_session
 from twin.core.scenario import Scenario, from_dict
 from twin.errors import ScenarioError
 
@@ -128,7 +128,7 @@ def replay(path: Path, *, sinks=(), robot: str | None = None) -> tuple[HostCore,
             break
         if out is not None:
             core.publish(sinks)
-    return _finish(core, sinks, last_t, truncated, meta)
+    return _finish(core, sinks, last_t, truncated, meta, outcome(records))
 
 
 def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks, robot: str | None = None
@@ -175,12 +175,16 @@ def _replay_text(path: Path, meta: dict, records: list, truncated: bool, sinks, 
             break
         if out is not None:
             core.publish(sinks)
-    return _finish(core, sinks, last_t, truncated, meta)
+    return _finish(core, sinks, last_t, truncated, meta, outcome(records))
 
 
-def _finish(core: HostCore, sinks, last_t: float, truncated: bool, meta: dict) -> tuple[HostCore, object, bool]:
+def _finish(core: HostCore, sinks, last_t: float, truncated: bool, meta: dict,
+            end: dict | None) -> tuple[HostCore, object, bool]:
     result = core.result(wall_time_s=last_t)
     m, n = result.metrics, core.rows
+    # how the session ended, as its END record says (None: torn, or a format-1 file)
+    m["replay"] = {"truncated": truncated, "outcome": end["outcome"] if end else None,
+                   "outcome_text": end["text"] if end else None, "planned_s": float(meta["duration_s"])}
     # what the live run left out of its scenario (a disturbance after its end), as it said
     m["disturbances_not_applied"] = meta.get("disturbances_not_applied", [])
     held = float(core.log["t"][n - 1]) if n else 0.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -366,6 +367,17 @@ def test_replay_of_a_torn_or_foreign_file(tmp_path, capsys):
     # the CSV writes 9 significant digits (twin.outputs.files): 0.9500000000000001 s reads 0.95
     assert m["replay"]["truncated"] is True and 0.5 < float(f"{m['duration_s']:.9g}") == held < 1.7
     assert m["real_time_factor"] == pytest.approx(held / m["wall_time_s"])
+    # cut on a record boundary (an unplug between two writes, kill -9): torn all the same,
+    # since its end record never came, and the replay says how far it goes
+    assert m["replay"]["outcome"] is None
+    boundary = tmp_path / "boundary.twinsession"
+    boundary.write_bytes(raw[:pos])
+    assert main(["replay", str(boundary), "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"the session is torn at \d+\.\d s of 2 s: boundary.twinsession has no end record", out), out
+    assert main(["replay", str(session), "--json"]) == 0
+    whole = json.loads(last_json(capsys))["replay"]
+    assert whole["truncated"] is False and whole["outcome"] == "completed"
     for name, content in (("other.twinsession", b"TWIN-SESSION 9\n" + raw[15:]), ("junk.twinsession", b"hello"),
                           ("empty.twinsession", b"")):
         f = tmp_path / name

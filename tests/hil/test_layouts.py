@@ -125,8 +125,9 @@ def test_every_earlier_layout_is_this_one_cut_short():
 
 def _as_recorded_in(session, out, layout_hash: int) -> None:
     """The session as a robot and host of an earlier layout recorded it: each frame cut to
-    the fields that layout had (its CRC made again), INFO's hash and the header's its."""
-    from hil.session import EVENT, RX, SessionWriter, read_session
+    the fields that layout had (its CRC made again), INFO's hash and the header's its, in
+    the session format of then (format 1: no end record)."""
+    from hil.session import END, EVENT, FORMAT_1, MAGIC, RX, SessionWriter, read_session
 
     layout = protocol.EARLIER_LAYOUTS[layout_hash]
     meta, records, _ = read_session(session)
@@ -135,6 +136,8 @@ def _as_recorded_in(session, out, layout_hash: int) -> None:
             if kind == EVENT:
                 w.event(t, data)
                 continue
+            if kind == END:
+                continue
             cls = protocol.MESSAGES[data[1]]
             payload = data[protocol.HEADER.size:-protocol.CRC.size][:layout.size(cls)]
             if cls is protocol.Info:
@@ -142,6 +145,7 @@ def _as_recorded_in(session, out, layout_hash: int) -> None:
             body = data[:protocol.HEADER.size] + payload
             body += protocol.CRC.pack(protocol.crc16(body))
             (w.rx if kind == RX else w.tx)(t, body)
+    out.write_bytes(FORMAT_1 + out.read_bytes()[len(MAGIC):])
 
 
 def test_a_session_of_the_earlier_layout_replays(tmp_path):

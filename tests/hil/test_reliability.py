@@ -16,7 +16,7 @@ import pytest
 from helpers import TWIN, error_lines, finish_emulator, needs_firmware, start_emulator, wait_for_control, wait_until
 
 from hil import protocol
-from hil.session import EVENT, RX, read_session
+from hil.session import END, EVENT, RX, outcome, read_session
 from twin.cli import main
 
 
@@ -104,7 +104,9 @@ def test_link_faults_end_the_run_within_a_second_with_one_line(tmp_path, name, e
     r = subprocess.run([*TWIN, "replay", str(session), "--json"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     m = _json(r.stdout)
-    assert m["replay"]["truncated"] is False
+    # whole: its end record says the link was lost, and why, in the host's own line
+    assert m["replay"]["truncated"] is False and m["replay"]["outcome"] == "link_lost"
+    assert words in m["replay"]["outcome_text"], m["replay"]
     _, records, _ = read_session(session)
     tel = [protocol.parse_body(d) for k, _, d in records if k == RX]
     assert any(f is not None and isinstance(f.message, protocol.Telemetry) for f in tel)
@@ -161,6 +163,8 @@ def test_interrupting_a_hil_run_commands_the_robot_to_zero_first(tmp_path, sig, 
     _, records, _ = read_session(session)
     last_tx = [protocol.parse_body(d) for k, _, d in records if k == 3][-1]
     assert isinstance(last_tx.message, protocol.Command) and last_tx.message.flags == 0
+    # and then its end record, after that stop: interrupted
+    assert outcome(records)["outcome"] == "interrupted" and records[-1][0] == END
     assert not (tmp_path / "o" / "metrics.json").exists()
 
 

@@ -450,14 +450,28 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ScenarioError(f"session file {path} does not exist")
     o = prepare_outputs(args, path.stem)
     try:
-        core, result, truncated = replay(path, sinks=[o.sink] if o.sink else [], robot=args.robot)
+        core, result, _torn = replay(path, sinks=[o.sink] if o.sink else [], robot=args.robot)  # in its metrics
     except SessionError as e:
         o.abort()
         raise ScenarioError(str(e)) from None
     except BaseException:
         o.abort()
         raise
-    result.metrics["replay"] = {"session": str(path), "truncated": truncated}
-    finish_outputs(args, o, result, core.rows, core.scenario,
-                   extra_lines=["the session file ends in a torn record (a crash or an unplug)"] if truncated else ())
+    result.metrics["replay"] = {"session": str(path), **result.metrics["replay"]}
+    finish_outputs(args, o, result, core.rows, core.scenario, extra_lines=_session_end_lines(result.metrics, path))
     return 0
+
+
+def _session_end_lines(m: dict, path: Path) -> list[str]:
+    """What a replay says of how its session ended: torn (no END record), or an END that is
+    not a completed run."""
+    from hil.session import OUTCOMES
+
+    r = m["replay"]
+    if r["truncated"]:
+        return [f"the session is torn at {m['duration_s']:.1f} s of {r['planned_s']:g} s: {path.name} "
+                "has no end record (a crash, kill -9 or an unplug); replayed as far as it goes"]
+    if r["outcome"] not in (None, "completed"):
+        return [f"the session ended early: {OUTCOMES[r['outcome']]}" + (f" ({r['outcome_text']})" if r["outcome_text"]
+                                                                       else "")]
+    return []
