@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import (
+    TWIN,
     WALL_KEYS,
     await_frame,
     emulator,
@@ -139,10 +140,10 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     link = metrics["link"]
     assert link["seq_gaps"] == 0 and link["crc_failures"] == 0 and link["control_rate_hz"] == 100
     assert metrics["shadow"]["position_divergence_max_m"] < 0.01
-    # the shadow's encoder angles against the robot's, in counts: measured max 1 count
-    # (0.27 RMS) with the twin's own parameters; 5 counts leaves room for a loaded machine
-    # delaying a COMMAND by a tick or two
-    assert metrics["shadow"]["encoder_divergence_max_counts"] <= 5
+    # the shadow's encoder angles against the robot's, in counts: 1 at most in every run of
+    # docs/hil.md's table, quiet or under a CPU hog, since each COMMAND is applied at the
+    # tick the robot reports (before command_ticks, one CI run reached 14)
+    assert metrics["shadow"]["encoder_divergence_max_counts"] <= 2
     # the replay gives the live run's numbers
     assert main(["replay", str(tmp_path / "s.twinsession"), "--json", "--out", str(tmp_path / "replay")]) == 0
     replayed = json.loads(last_json(capsys))
@@ -152,6 +153,27 @@ def test_hil_hypotrochoid_ends_within_a_centimetre_of_sim(tmp_path, capsys):
     again = np.genfromtxt(tmp_path / "replay" / "timeseries.csv", delimiter=",", names=True)
     for col in ("t", "x", "y", "X2", "wL_cmd", "wR_meas", "x_shadow", "wall_time_s"):
         assert np.array_equal(live[col], again[col], equal_nan=True), col
+
+
+@pytest.mark.realtime
+def test_the_shadow_keeps_its_quiet_figure_under_a_cpu_hog(record_property):
+    """Two busy processes on the machine's 2 cores beside the host and the emulator at
+    --speed 5 (a firmware tick is 1 ms of wall time): COMMANDs come late, and the shadow
+    applies each at the tick the robot did. docs/hil.md: 0.144 to 0.152 mm under the hog,
+    0.142 to 0.150 mm without, against 1.6 to 8.0 mm before command_ticks."""
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        with emulator("hypotrochoid", "--speed", "5") as emu:
+            r = subprocess.run([*TWIN, "hil", "hypotrochoid", "--port", emu.port, "--duration", "20", "--json"],
+                               capture_output=True, text=True, timeout=120)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert r.returncode == 0, r.stderr
+    shadow = json.loads(r.stdout[r.stdout.index("{"):])["shadow"]
+    record_property("shadow", shadow)
+    assert shadow["position_divergence_max_m"] < 0.001 and shadow["encoder_divergence_max_counts"] <= 2, shadow
 
 
 @pytest.mark.realtime
