@@ -87,8 +87,11 @@ class Hello(Message):
 
     TYPE: ClassVar[int] = 0x01
     NAME: ClassVar[str] = "HELLO"
-    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<I")
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<II")
     layout_hash: int = 0  # the host's LAYOUT_HASH
+    # the host's pick for this HELLO, which its INFO echoes: an INFO still on its way from
+    # an earlier HELLO (a backlog in the pipe) is told apart from this one's answer
+    nonce: int | None = 0
 
 
 @dataclass(frozen=True)
@@ -97,7 +100,7 @@ class Info(Message):
 
     TYPE: ClassVar[int] = 0x02
     NAME: ClassVar[str] = "INFO"
-    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<IBBHIHHHfffff")
+    LAYOUT: ClassVar[struct.Struct] = struct.Struct("<IBBHIHHHfffffI")
     layout_hash: int = 0  # the firmware's LAYOUT_HASH: first, so it reads in any version
     fw_major: int = 0
     fw_minor: int = 0
@@ -112,6 +115,7 @@ class Info(Message):
     # what a host cannot otherwise know: the clamp of rule 4, and what duty 1 means in volts
     wheel_limit_rad_s: float = 0.0  # setpoints beyond +-this are clamped, rad/s at the wheel
     supply_voltage_v: float = 0.0  # the H-bridge supply: motor voltage = duty x this
+    hello_nonce: int | None = 0  # the nonce of the HELLO this INFO answers
 
 
 @dataclass(frozen=True)
@@ -238,13 +242,23 @@ class EarlierLayout(NamedTuple):
 #: test holds to this). A host meeting one on the link names it, so which side is the
 #: older; a session recorded in one replays, its missing fields None (parse_body's layout).
 EARLIER_LAYOUTS = {
-    0x3CDE434A: EarlierLayout({0x02: 11, 0x20: 12}, "INFO without wheel_limit_rad_s and supply_voltage_v, "
+    0x3CDE434A: EarlierLayout({0x01: 1, 0x02: 11, 0x20: 12},
+                              "HELLO without a nonce, INFO without wheel_limit_rad_s, supply_voltage_v and "
+                              "hello_nonce, TELEMETRY without command_ticks and previous_command_ticks"),
+    0x98853A32: EarlierLayout({0x01: 1, 0x02: 13, 0x20: 12}, "HELLO without a nonce, INFO without hello_nonce, "
                               "TELEMETRY without command_ticks and previous_command_ticks"),
-    0x98853A32: EarlierLayout({0x20: 12}, "TELEMETRY without command_ticks and previous_command_ticks"),
 }
 
 for _m in MESSAGES.values():
     assert _m.LAYOUT.size <= MAX_PAYLOAD, _m
+
+
+def earlier_hello(seq: int) -> bytes:
+    """A HELLO as every earlier layout had it (the hash alone, 4 bytes), on the wire: a
+    robot of an earlier layout drops this layout's longer HELLO for its length and would
+    stay silent, and answers this one with its INFO, so a host can name its layout."""
+    body = HEADER.pack(PROTOCOL_VERSION, Hello.TYPE, seq) + struct.pack("<I", LAYOUT_HASH)
+    return DELIMITER + cobs.encode(body + CRC.pack(crc16(body))) + DELIMITER
 
 
 def frame_body(message: Message, seq: int, *, version: int = PROTOCOL_VERSION) -> bytes:
@@ -306,6 +320,11 @@ def parse_body(body: bytes, stats: DecoderStats | None = None, layout: int = LAY
         s.unknown_type += 1
         return None
     payload = body[HEADER.size:-2]
+    if cls is Hello and len(payload) >= 4:
+        # answered at any length from the hash's 4 bytes (docs/protocol.md, How the protocol
+        # grows): the nonce where there is one, 0 for an earlier layout's HELLO
+        nonce = struct.unpack_from("<I", payload, 4)[0] if len(payload) >= 8 else 0
+        return Frame(version, mtype, seq, Hello(struct.unpack_from("<I", payload)[0], nonce), bytes(body))
     if layout != LAYOUT_HASH:
         return _parse_earlier(body, payload, cls, seq, EARLIER_LAYOUTS[layout], s)
     if len(payload) != cls.LAYOUT.size:

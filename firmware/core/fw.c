@@ -10,8 +10,8 @@
 #define FW_PID_DERIVATIVE_N 10.0f
 
 /* payload lengths, by type (docs/protocol.md, "Messages") */
-#define LEN_HELLO 4u
-#define LEN_INFO 38u
+#define LEN_HELLO 8u
+#define LEN_INFO 42u
 #define LEN_COMMAND 9u
 #define LEN_SET_GAINS 12u
 #define LEN_PING 8u
@@ -352,7 +352,7 @@ void fw_sync_telemetry(fw_state_t *fw) { fw->telemetry_phase = 0; }
 
 /* -- receive ------------------------------------------------------------------------ */
 
-static void on_hello(fw_state_t *fw) {
+static void on_hello(fw_state_t *fw, const uint8_t *hello, size_t len) {
     uint8_t p[LEN_INFO];
     const fw_config_t *c = &fw->cfg;
     fw->streaming = 1;
@@ -370,6 +370,9 @@ static void on_hello(fw_state_t *fw) {
     put_f32(p + 26, c->kd);
     put_f32(p + 30, c->wheel_limit_rad_s);
     put_f32(p + 34, c->supply_voltage_v);
+    /* the HELLO's nonce, echoed byte for byte; 0 for a HELLO of the earlier layouts, which had none */
+    memset(p + 38, 0, 4);
+    if (len >= LEN_HELLO) memcpy(p + 38, hello + 4, 4);
     (void)send_frame(fw, FW_MSG_INFO, p, LEN_INFO);
 }
 
@@ -454,14 +457,16 @@ static int on_body(fw_state_t *fw, const uint8_t *body, size_t n, uint64_t now_u
         default: fw->rx.unknown_type++; return -1;
     }
     len = n - FW_HEADER_LEN - FW_CRC_LEN;
-    if (len != want) {
+    /* a HELLO is answered at any length from the hash's 4 bytes on (docs/protocol.md, "How
+     * the protocol grows"): a host of another layout always hears an INFO back */
+    if (type == FW_MSG_HELLO ? len < 4u : len != want) {
         fw->rx.bad_length++;
         return -1;
     }
     /* a valid frame of a robot-to-host type is a frame (as the Python decoder counts
      * it) that the robot has nothing to do with: an echoing line, say */
     switch (type) {
-        case FW_MSG_HELLO: on_hello(fw); break;
+        case FW_MSG_HELLO: on_hello(fw, body + FW_HEADER_LEN, len); break;
         case FW_MSG_COMMAND: on_command(fw, seq, body + FW_HEADER_LEN, now_us); break;
         case FW_MSG_SET_GAINS: on_set_gains(fw, seq, body + FW_HEADER_LEN); break;
         case FW_MSG_PING: on_ping(fw, body + FW_HEADER_LEN, now_us); break;

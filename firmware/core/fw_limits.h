@@ -8,7 +8,7 @@
 
 /* Protocol sizes: fixed by docs/protocol.md, shared with hil/protocol.py. */
 #define FW_PROTOCOL_VERSION 1u
-#define FW_LAYOUT_HASH 0x310ffdb1UL /* hil.protocol.LAYOUT_HASH; a test holds them equal */
+#define FW_LAYOUT_HASH 0x584c0f9bUL /* hil.protocol.LAYOUT_HASH; a test holds them equal */
 #define FW_HEADER_LEN 4u
 #define FW_CRC_LEN 2u
 #define FW_MAX_PAYLOAD 48u

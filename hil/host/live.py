@@ -10,6 +10,7 @@ meets them.
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -94,6 +95,8 @@ class Host:
         self.latency_s: list[float] = []
         self.late_warnings = 0
         self.reconnects = 0
+        self._nonces: set[int] = set()  # this handshake's HELLOs'
+        self.stale_infos = 0  # INFOs that answered an earlier HELLO, dropped
         self.link: Link | None = None
         self._old_stats: list = []  # of links closed by reconnects, for the summary
         self.session: SessionWriter | None = None
@@ -159,14 +162,42 @@ class Host:
             if isinstance(item[1].message, kinds):
                 return item
 
+    def _hello(self) -> None:
+        """A HELLO with a nonce of its own, which the INFO answering it echoes."""
+        nonce = int.from_bytes(os.urandom(4), "little")
+        self._nonces.add(nonce)
+        self.link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH, nonce=nonce))
+
+    def _await_info(self, timeout_s: float) -> protocol.Info | None:
+        """The INFO answering one of this handshake's HELLOs, or one of another layout
+        (whose nonce, if it has one, says nothing here). An INFO of an earlier HELLO, still
+        on its way (a backlog from an earlier session), is dropped and counted."""
+        deadline = time.perf_counter() + timeout_s
+        while (left := deadline - time.perf_counter()) > 0:
+            got = self._await((protocol.Info,), left)
+            if got is None:
+                return None
+            info = got[1].message
+            if info.layout_hash != protocol.LAYOUT_HASH or info.hello_nonce in self._nonces:
+                return info
+            self.stale_infos += 1
+        return None
+
     def _handshake(self, *, sniff: bool = True) -> protocol.Info:
+        self._nonces = set()
         for _ in range(3):
-            self.link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH))
-            got = self._await((protocol.Info,), self.opt.handshake_timeout_s / 3)
-            if got is not None:
-                return self._checked_info(got[1].message)
+            self._hello()
+            info = self._await_info(self.opt.handshake_timeout_s / 3)
+            if info is not None:
+                return self._checked_info(info)
             if not self.link.alive:
                 break
+        if self.link.alive:
+            # a robot of an earlier layout drops this HELLO for its length: ask as it would
+            self.link.write_raw(protocol.earlier_hello(0))
+            info = self._await_info(0.3)
+            if info is not None:
+                return self._checked_info(info)
         seen = self.link.decoder.last_version_seen
         if seen is not None:
             raise HilInputError(f"the robot speaks protocol version {seen}; this host speaks "
@@ -207,20 +238,20 @@ class Host:
             tried.append(baud)
             link.head = bytearray()
             try:
-                link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH))
-                got = self._await((protocol.Info,), wait_s)
+                self._hello()
+                got = self._await_info(wait_s)
                 if got is not None:
                     if baud != first:
                         # a robot that was only late (booting) answers at the baud asked for
                         # too (and a pty at any): then that baud is right and the run goes on
                         port.baudrate = first
-                        link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH))
-                        again = self._await((protocol.Info,), wait_s)
+                        self._hello()
+                        again = self._await_info(wait_s)
                         if again is None:
                             return (f"{self.opt.port} answers at {baud} baud, not {first}: give --baud {baud}",
                                     tried, None)
                         got = again
-                    return None, tried, got[1].message
+                    return None, tried, got
                 link.write_raw(PROBE_TEXT)
             except LinkError:
                 break
@@ -361,7 +392,7 @@ class Host:
                 # our COMMANDs keep reading as old: the robot's window is off (a garbled
                 # frame with a far-ahead seq got through); HELLO resets it. A passive host
                 # sends no COMMANDs: the stale ones are another driver's, not its to fix
-                self.link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH))
+                self._hello()
                 self._event("rehello", "the robot keeps rejecting commands as stale; sent HELLO")
                 w.stale_rising = 0
         else:
@@ -436,7 +467,7 @@ class Host:
             "rtt_ms_median": statistics.median(rtt) if rtt else None,
             "latency_ms_median": statistics.median(lat) if lat else None,
             "latency_ms_p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
-            "late_warnings": self.late_warnings, "reconnects": self.reconnects,
+            "late_warnings": self.late_warnings, "reconnects": self.reconnects, "stale_infos": self.stale_infos,
             "robot": dict(self.robot_counters),  # the robot's own TELEMETRY counters
             "events": list(self.events),  # each: kind, text, host_time_s, robot_time_s
             "event_counts": {k: sum(1 for e in self.events if e["kind"] == k)

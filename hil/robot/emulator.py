@@ -380,7 +380,8 @@ class Emulator:
                                      encoder_cpr=c.encoder_cpr,
                               firmware_rate_hz=round(c.rate_hz), telemetry_rate_hz=round(self.telemetry_rate_hz),
                               watchdog_ms=round(c.watchdog_s * 1e3), kp=c.kp, ki=c.ki, kd=c.kd,
-                              wheel_limit_rad_s=self.wheel_limit, supply_voltage_v=c.supply_voltage_v))
+                              wheel_limit_rad_s=self.wheel_limit, supply_voltage_v=c.supply_voltage_v,
+                              hello_nonce=m.nonce))
         elif isinstance(m, protocol.Command):
             if not protocol.seq_newer(frame.seq, self.last_cmd_seq):
                 self.counters.stale += 1

@@ -14,6 +14,7 @@ import math
 import os
 import re
 import select
+import struct
 import tty
 
 import pytest
@@ -161,12 +162,37 @@ def r_frames_before_hello_none(robot):
 
 
 def r_hello_info(robot):
-    """“The robot answers with INFO and starts streaming TELEMETRY.” with the INFO fields."""
-    info = hello(robot)
+    """“The robot answers with INFO and starts streaming TELEMETRY.” with the INFO fields,
+    and “the INFO that answers it echoes it”: HELLO's nonce, every bit of it."""
+    for nonce in (0xDEADBEEF, 0, 0x00FF00FF):
+        robot.send(protocol.encode(protocol.Hello(protocol.LAYOUT_HASH, nonce), 0))
+        robot.step()
+        (info,) = [f.message for f in frames(robot) if isinstance(f.message, protocol.Info)]
+        assert info.hello_nonce == nonce
     assert info.layout_hash == protocol.LAYOUT_HASH and info.firmware_rate_hz == RATE_HZ
     assert info.telemetry_rate_hz == RATE_HZ // EVERY and info.watchdog_ms == 200 and info.encoder_cpr > 0
     assert info.kp == pytest.approx(0.0127) and info.ki == pytest.approx(0.1573) and info.kd == 0.0
     assert info.wheel_limit_rad_s == pytest.approx(9.9) and info.supply_voltage_v == pytest.approx(12.0)
+
+
+def r_hello_of_any_length_is_answered(robot):
+    """“a robot answers a HELLO of any length from 4 bytes (the hash; the nonce is read
+    where it is there, 0 where it is not)”: an earlier host's 4 bytes, a later host's 12;
+    3 bytes are a frame too short for its type, dropped and counted."""
+
+    def raw_hello(payload: bytes) -> bytes:
+        return wire(protocol.HEADER.pack(1, protocol.Hello.TYPE, 0) + payload + b"\0\0")
+
+    for payload, nonce in ((struct.pack("<I", 0x3CDE434A), 0), (struct.pack("<III", 1, 0xCAFE, 7), 0xCAFE)):
+        robot.send(raw_hello(payload))
+        robot.step()
+        (info,) = [f.message for f in frames(robot) if isinstance(f.message, protocol.Info)]
+        assert info.hello_nonce == nonce
+    reasons = robot.rx_reasons()
+    robot.send(raw_hello(b"\x01\x02\x03"))
+    robot.step()
+    assert not [f for f in frames(robot) if isinstance(f.message, protocol.Info)]
+    assert robot.rx_reasons()["bad_length"] == reasons["bad_length"] + 1
 
 
 def r_hello_hash_not_checked(robot):
@@ -675,7 +701,7 @@ def r_reset_starts_afresh(robot):
     assert tel[0].last_command_seq == 0 and tel[0].stale_commands == 0
 
 
-RULES = [r_frames_before_hello_none, r_hello_info, r_hello_hash_not_checked,
+RULES = [r_frames_before_hello_none, r_hello_info, r_hello_of_any_length_is_answered, r_hello_hash_not_checked,
          r_last_command_seq_zero_before_any_command, r_command_ticks, r_streaming_every_n_ticks_with_the_ticks_time,
          r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
          r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
@@ -723,7 +749,7 @@ def test_the_emulators_info_is_the_documents_example_byte_for_byte():
     (wire,) = [w for name, _kv, _body, w in doc_examples() if name == "INFO"]
     robot = PyRobot()
     try:
-        robot.send(protocol.encode(protocol.Hello(protocol.LAYOUT_HASH), 0))
+        robot.send(protocol.encode(protocol.Hello(protocol.LAYOUT_HASH, 0x2A5C91E7), 0))  # the example's nonce
         robot.step()
         got = robot.received()
     finally:
@@ -733,8 +759,9 @@ def test_the_emulators_info_is_the_documents_example_byte_for_byte():
 
 class _BackloggedRobot:
     """A robot on a pty that, on HELLO, first sends what a relay (socat) still held from
-    the previous session: ARMED TELEMETRY with a far clock and rising stale_commands,
-    then its INFO, then fresh TELEMETRY at 100 Hz. It records every frame the host sends."""
+    the previous session: ARMED TELEMETRY with a far clock and rising stale_commands and
+    that session's INFO (another HELLO's nonce, other gains), then its INFO, then fresh
+    TELEMETRY at 100 Hz. It records every frame the host sends."""
 
     STALE = 410  # what one session through a socat pair received
 
@@ -772,10 +799,11 @@ class _BackloggedRobot:
                             self._send(protocol.Telemetry(robot_time_us=50_000_000 + 10_000 * i,
                                                           status=protocol.STATUS_ARMED,
                                                    last_command_seq=9000, stale_commands=i))
-                        self._send(protocol.Info(layout_hash=protocol.LAYOUT_HASH, encoder_cpr=6400,
-                                                 firmware_rate_hz=200,
-                                          telemetry_rate_hz=100, watchdog_ms=200, kp=0.0127, ki=0.1573, kd=0.0,
-                                          wheel_limit_rad_s=9.9, supply_voltage_v=12.0))
+                        info = dict(layout_hash=protocol.LAYOUT_HASH, encoder_cpr=6400, firmware_rate_hz=200,
+                                    telemetry_rate_hz=100, watchdog_ms=200, ki=0.1573, kd=0.0,
+                                    wheel_limit_rad_s=9.9, supply_voltage_v=12.0)
+                        self._send(protocol.Info(**info, kp=0.5, hello_nonce=f.message.nonce ^ 1))  # the old one
+                        self._send(protocol.Info(**info, kp=0.0127, hello_nonce=f.message.nonce))
                         streaming = True
                     elif isinstance(f.message, protocol.Ping):
                         self._send(protocol.Pong(token=f.message.token, robot_time_us=10_000 * k))
@@ -812,6 +840,8 @@ def test_the_host_ignores_frames_before_info_and_a_passive_host_sends_no_command
     assert core.rows > 20 and max(times) < 10.0, (core.rows, max(times))  # no stale frame reached the core
     sent = [type(f.message) for f in robot.got]
     assert sent == [protocol.Hello] + [protocol.Ping] * 5, sent  # no COMMAND, and no HELLO for others' stale COMMANDs
+    # the INFO that answered its own HELLO, not the earlier session's still in the relay
+    assert core.record.gains["kp"] == 0.0127 and host.stale_infos == 1
 
 
 def test_the_conformance_list_names_tests_that_exist():

@@ -25,22 +25,32 @@ def _info_frame(payload: bytes, seq: int = 0) -> bytes:
     return protocol.DELIMITER + cobs_codec.encode(body) + protocol.DELIMITER
 
 
-def _scripted_robot(payload: bytes):
-    """A pty whose far end answers every HELLO with one INFO of `payload`."""
+def _scripted_robot(payload: bytes, hello_bytes: int | None):
+    """A pty whose far end answers a HELLO with one INFO of `payload`: a HELLO of exactly
+    `hello_bytes` of payload, as the robots of the earlier layouts checked it (they drop
+    any other length), or of any length from 4 bytes (None), as the rule is from this
+    layout on. Its own reading of the frames, as a robot of another layout would have."""
     master, slave = os.openpty()
     tty.setraw(slave)
     stop = threading.Event()
 
     def serve() -> None:
-        dec = protocol.Decoder()
+        buf = b""
         while not stop.is_set():
             try:
-                data = os.read(master, 4096)
+                buf += os.read(master, 4096)
             except OSError:
                 return
-            for f in dec.feed(data):
-                if isinstance(f.message, protocol.Hello):
-                    os.write(master, _info_frame(payload, f.seq))
+            *runs, buf = buf.split(b"\x00")
+            for run in runs:
+                try:
+                    body = cobs_codec.decode(run) if run else b""
+                except cobs_codec.DecodeError:
+                    continue
+                n = len(body) - protocol.HEADER.size - protocol.CRC.size
+                if len(body) < 6 or body[1] != protocol.Hello.TYPE or n < 4 or (hello_bytes and n != hello_bytes):
+                    continue
+                os.write(master, _info_frame(payload, struct.unpack_from("<H", body, 2)[0]))
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
@@ -56,12 +66,12 @@ PREVIOUS = struct.pack("<IBBHIHHHfffff", 0x98853A32, 0, 5, 0, 6400, 200, 100, 20
 @pytest.mark.parametrize("case", ["earlier", "previous", "newer"])
 def test_a_robot_of_another_layout_gets_one_line_naming_both_hashes(case):
     if case == "earlier":
-        payload = EARLIER
-    elif case == "previous":  # INFO of today's length: the hash alone tells
-        payload = PREVIOUS
+        payload, hello = EARLIER, 4
+    elif case == "previous":
+        payload, hello = PREVIOUS, 4
     else:  # a layout this host has never seen, with fields appended: its hash unknown here
-        payload = struct.pack("<I", 0x12345678) + EARLIER[4:] + struct.pack("<fff", 9.9, 12.0, 1.0)
-    master, slave, stop = _scripted_robot(payload)
+        payload, hello = struct.pack("<I", 0x12345678) + PREVIOUS[4:] + struct.pack("<II", 7, 1), None
+    master, slave, stop = _scripted_robot(payload, hello)
     try:
         r = subprocess.run([*TWIN, "hil", "line", "--port", os.ttyname(slave), "--duration", "1"],
                            capture_output=True, text=True, timeout=60)
@@ -76,10 +86,10 @@ def test_a_robot_of_another_layout_gets_one_line_naming_both_hashes(case):
         assert "an earlier protocol layout than this host" in err and "0x3cde434a (30-byte INFO)" in err
         assert "reflash the robot" in err
     elif case == "previous":
-        assert "an earlier protocol layout than this host" in err and "0x98853a32 (38-byte INFO, firmware 0.5.0)" in err
-        assert "TELEMETRY without command_ticks" in err and "reflash the robot" in err
+        assert "an earlier protocol layout than this host" in err and "0x98853a32 (38-byte INFO)" in err
+        assert "HELLO without a nonce" in err and "reflash the robot" in err
     else:
-        assert "0x12345678 (42-byte INFO)" in err and "update this host" in err
+        assert "0x12345678 (46-byte INFO)" in err and "update this host" in err
     assert "no answer to HELLO" not in err
 
 
