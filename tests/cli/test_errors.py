@@ -103,7 +103,9 @@ def _fake_robot(info: protocol.Info, *, version: int = protocol.PROTOCOL_VERSION
             first = time.monotonic() if first is None else first
             for f in dec.feed(data):
                 if isinstance(f.message, protocol.Hello) and time.monotonic() - first >= quiet_s:
-                    os.write(master, protocol.encode(info, 0, version=version))
+                    # the INFO that answers this HELLO echoes its nonce, as a robot's does
+                    answer = dataclasses.replace(info, hello_nonce=f.message.nonce)
+                    os.write(master, protocol.encode(answer, 0, version=version))
 
     th = threading.Thread(target=serve, daemon=True)
     th.start()
@@ -125,7 +127,8 @@ INFO = protocol.Info(layout_hash=protocol.LAYOUT_HASH, fw_major=9, fw_minor=0, f
 @pytest.mark.parametrize("info, version, words", [
     (INFO, 2, "the robot speaks protocol version 2; this host speaks version 1"),
     (dataclasses.replace(INFO, layout_hash=0x12345678), protocol.PROTOCOL_VERSION,
-     "another protocol layout: layout hash 0x12345678 (38-byte INFO, firmware 9.0.0) against this host's"),
+     f"another protocol layout: layout hash 0x12345678 ({protocol.Info.LAYOUT.size}-byte INFO, firmware 9.0.0) "
+     "against this host's"),
 ], ids=["version", "layout"])
 def test_a_robot_built_from_another_protocol_is_named(capsys, info, version, words):
     path, close = _fake_robot(info, version=version)
