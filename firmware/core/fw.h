@@ -27,10 +27,11 @@
 
 #include "fw_limits.h"
 
-/* the firmware's own version, sent in INFO (the Python emulator says 0.5.0); 0.6: INFO
- * carries the wheel limit and the supply voltage */
+/* the firmware's own version, sent in INFO (the Python emulator says the same); 0.6: INFO
+ * carries the wheel limit and the supply voltage; 0.7: TELEMETRY the command ticks, INFO
+ * HELLO's nonce */
 #define FW_VERSION_MAJOR 0u
-#define FW_VERSION_MINOR 6u
+#define FW_VERSION_MINOR 7u
 #define FW_VERSION_PATCH 0u
 
 /* message types */

@@ -204,11 +204,13 @@ class HostCore:
             self.shadow.reset(sc.x0_m, sc.y0_m, sc.theta0_rad)
             self._shadow_ticks = 0
         #: where a rebooted robot's firmware started again, in reference time: the shadow's
-        #: restarts there too, with the gains the robot boots with (INFO's, before any SET_GAINS),
-        #: and is put back on the robot's odometry (`_resync_shadow`)
+        #: restarts there too, with the gains the robot boots with (INFO's, before any
+        #: SET_GAINS) or those it acknowledged since (the host sends --gains again on a
+        #: reconnect), and is put back on the robot's odometry (`_resync_shadow`)
         self._robot_booted_at: float | None = None
         self._resync = False
-        self._boot_gains = (cfg.firmware.kp, cfg.firmware.ki, cfg.firmware.kd)
+        self._boot_gains = {"kp": cfg.firmware.kp, "ki": cfg.firmware.ki, "kd": cfg.firmware.kd}
+        self._gains_since_sample: dict[str, float] | None = None
         self.record = RunRecord.empty(
             sc, n, columns=HIL_COLUMNS, timestep_s=cfg.timestep_s, firmware_rate_hz=cfg.firmware_rate_hz,
             control_rate_hz=cfg.control_rate_hz, gains=cfg.gains(), limits=cfg.limits,
@@ -248,6 +250,9 @@ class HostCore:
         self.record.gains.update({k: f32_round(v) for k, v in gains.items()})
         if self.shadow is not None:
             self.shadow.firmware.set_gains(**gains)
+            # acknowledged after the robot's last sample: gains it took since a reboot that
+            # the next sample may reveal (the shadow's restart keeps them, not the boot gains)
+            self._gains_since_sample = dict(gains)
 
     def on_sent(self, message: protocol.Message, seq: int) -> None:
         """A frame the host put on the wire (live, or read back from a session): the
@@ -336,6 +341,7 @@ class HostCore:
             rec = rec._replace(wL_cmd=wl, wR_cmd=wr)
         self._mirror(rec.x, rec.y, rec.theta, smp.counts_left * k, smp.counts_right * k)
         sx, sy, sth, swl, swr, scl, scr = self._advance_shadow(t, rec.wL_cmd, rec.wR_cmd, smp)
+        self._gains_since_sample = None
         if self._resync:
             sx, sy, sth = self._resync_shadow(rec, smp, (sx, sy), scl, scr)
         dcl = count_delta(scl, smp.counts_left) if scl is not None else math.nan
@@ -396,8 +402,11 @@ class HostCore:
         if rebased:
             self.state = self.state._replace(counts_left=smp.counts_left, counts_right=smp.counts_right)
             self._count0 = (self._count0[0] - dl, self._count0[1] - dr)
-            self._robot_booted_at = t_new - smp.time_s  # its clock counts from its boot
-            self._resync = self.shadow is not None
+            if self._across_gap:
+                # a robot that rebooted (a fresh firmware streams only after a HELLO, so
+                # not within one link): its firmware, and the shadow's, start afresh
+                self._robot_booted_at = t_new - smp.time_s  # its clock counts from its boot
+                self._resync = self.shadow is not None
         self._last = smp
         self.clock_events.append({
             "kind": "clock_jump", "robot_time_s": smp.time_s, "previous_robot_time_s": last.time_s,
@@ -437,7 +446,7 @@ class HostCore:
             self._shadow_to(self._robot_booted_at)
             self._robot_booted_at = None
             fw.reset()
-            fw.set_gains(*self._boot_gains)
+            fw.set_gains(**(self._gains_since_sample or self._boot_gains))
         seq, ticks = smp.command_seq, smp.command_ticks
         aligned = seq is not None and self.start_on_armed
         if aligned and seq != self._shadow_seq and seq in self._sent:

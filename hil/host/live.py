@@ -104,7 +104,8 @@ class Host:
         self._perf0 = time.perf_counter()
         self._wall0 = time.time()
         #: the robot's own counters, as its last TELEMETRY reported them
-        self.robot_counters: dict[str, int] = {}
+        self.robot_counters: dict[str, int] = {}  # the robot's own, since its boot
+        self.robot_session: dict[str, int] = {}  # what they rose by in this run
 
     # the session file and events -----------------------------------------------------
 
@@ -384,8 +385,14 @@ class Host:
         else:
             w.late = False
         w.last_rx = t_rx
-        self.robot_counters = {"crc_failures": m.crc_failures, "overruns": m.overruns,
-                               "stale_commands": m.stale_commands}
+        now = {"crc_failures": m.crc_failures, "overruns": m.overruns, "stale_commands": m.stale_commands}
+        # HELLO resets none of the robot's counters (docs/protocol.md): this session's are
+        # what they rose by over its frames (u16, wrapping; a fall by more than half the
+        # range is a robot that restarted them, and counts from 0)
+        for k, v in now.items():
+            d = (v - self.robot_counters.get(k, v)) & 0xFFFF
+            self.robot_session[k] = self.robot_session.get(k, 0) + (v if d >= 0x8000 else d)
+        self.robot_counters = now
         if w.stale_prev is not None and m.stale_commands != w.stale_prev:
             w.stale_rising += 1
             if w.stale_rising >= 5 and not self.opt.passive:
@@ -430,6 +437,9 @@ class Host:
                 continue
             try:
                 self._handshake(sniff=False)
+                if self.opt.gains is not None:
+                    # a robot that rebooted runs its boot gains again: the run's go again
+                    self._set_gains(*self.opt.gains)
             except (LinkFailure, LinkError, HilInputError):
                 self._old_stats.append(self.link.stats())
                 self.link.close()
@@ -468,7 +478,8 @@ class Host:
             "latency_ms_median": statistics.median(lat) if lat else None,
             "latency_ms_p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
             "late_warnings": self.late_warnings, "reconnects": self.reconnects, "stale_infos": self.stale_infos,
-            "robot": dict(self.robot_counters),  # the robot's own TELEMETRY counters
+            "robot": dict(self.robot_session),  # the robot's own TELEMETRY counters, this run's
+            "robot_since_boot": dict(self.robot_counters),
             "events": list(self.events),  # each: kind, text, host_time_s, robot_time_s
             "event_counts": {k: sum(1 for e in self.events if e["kind"] == k)
                              for k in sorted({e["kind"] for e in self.events})},

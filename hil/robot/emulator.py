@@ -68,7 +68,7 @@ from twin.firmwares.dspic_config import wrap_i32
 
 __all__ = ["Emulator", "EmulatorOptions", "Injected", "PortClosed", "PortGone", "RawPort", "wire_status"]
 
-FIRMWARE_VERSION = (0, 5, 0)  # 0.5: INFO carries the wheel limit and the supply
+FIRMWARE_VERSION = (0, 7, 0)  # firmware/core/fw.h's: 0.7, the command ticks and HELLO's nonce
 
 
 

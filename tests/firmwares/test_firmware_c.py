@@ -389,7 +389,7 @@ def test_sil_handshake_gains_latch_and_stale_commands_over_a_pty():
     with emulator("line", "--speed", "2", "--firmware", "c") as emu, Link.open(emu.port) as link:
         link.send(protocol.Hello(layout_hash=protocol.LAYOUT_HASH))
         info = await_frame(link, protocol.Info).message
-        assert (info.layout_hash, info.fw_major, info.fw_minor) == (protocol.LAYOUT_HASH, 0, 6)
+        assert (info.layout_hash, info.fw_major, info.fw_minor) == (protocol.LAYOUT_HASH, 0, 7)
         assert info.encoder_cpr == 6400 and info.firmware_rate_hz == 200 and info.telemetry_rate_hz == 100
         seq = link.send(protocol.SetGains(kp=0.2, ki=0.1573, kd=0.0))
         ack = await_frame(link, protocol.GainsAck).message

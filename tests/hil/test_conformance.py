@@ -392,7 +392,7 @@ def r_sequence_window(robot):
 
 
 def r_hello_resets_the_window(robot):
-    """Rule 1: “HELLO resets last, so the first COMMAND of a session is always newer.”"""
+    """Rule 1: “HELLO forgets last: until a COMMAND of the session is applied there is none”."""
     hello(robot)
     _cmd(robot, 1.0, 1.0, protocol.ENABLE | protocol.ARM, 500)
     robot.step()
@@ -483,8 +483,8 @@ def r_latch(robot):
 
 def r_arm_without_enable(robot):
     """Rule 3: “A COMMAND without ENABLE stops the wheels and disarms, whatever its ARM
-    bit: ENABLE is read first, so ARM without ENABLE is a stop. It leaves WATCHDOG as it
-    was (only an arming clears it).”"""
+    bit, when it is handled: both duties are 0 from then on ... ENABLE is read first, so
+    ARM without ENABLE is a stop. It leaves WATCHDOG as it was (only an arming clears it).”"""
     hello(robot)
     _cmd(robot, 3.0, 3.0, protocol.ARM, 1)  # to a disarmed robot: it stays so
     robot.step(EVERY)
@@ -547,7 +547,8 @@ def r_range(robot):
 
 def r_set_gains(robot):
     """SET_GAINS: “The robot always answers with GAINS_ACK. Gains that are not finite, or
-    are negative, are rejected.” The ACK carries “the gains now in force”."""
+    are negative, are rejected, and one such gain rejects all three: none changes, and
+    GAINS_ACK reports the gains still in force.”"""
     hello(robot)
     robot.send(protocol.encode(protocol.SetGains(0.02, 0.2, 0.0), 7))
     robot.step()
@@ -558,7 +559,33 @@ def r_set_gains(robot):
         robot.step()
         (ack,) = [f.message for f in frames(robot) if isinstance(f.message, protocol.GainsAck)]
         assert ack.acked_seq == seq and ack.result == protocol.GAINS_REJECTED and ack.kp == pytest.approx(0.02)
+        # “one such gain rejects all three: none changes”: the two good ones did not take
+        assert ack.ki == pytest.approx(0.2) and ack.kd == 0.0
     assert hello(robot).kp == pytest.approx(0.02)
+
+
+def r_set_gains_takes_minus_zero(robot):
+    """“-0.0 is not negative (IEEE 754: -0.0 >= 0), so it is accepted, as 0.”"""
+    hello(robot)
+    robot.send(protocol.encode(protocol.SetGains(0.02, 0.2, -0.0), 7))
+    robot.step()
+    (ack,) = [f.message for f in frames(robot) if isinstance(f.message, protocol.GainsAck)]
+    assert ack.result == protocol.GAINS_OK and ack.kd == 0.0 and ack.kp == pytest.approx(0.02)
+
+
+def r_first_command_of_a_session_any_seq(robot):
+    """“the session's first COMMAND is applied whatever its seq (0, 40 000 or any other)”"""
+    for seq, flags in ((0, protocol.ENABLE | protocol.ARM), (40_000, protocol.ENABLE | protocol.ARM), (0, 0)):
+        hello(robot)
+        robot.step(EVERY)
+        before = telemetry(robot)[-1].stale_commands
+        _cmd(robot, 0.5, 0.5, flags, seq)
+        robot.step(EVERY)
+        t = telemetry(robot)[-1]
+        # applied: it runs (command_ticks, since last_command_seq 0 would read the same
+        # either way), and it is not counted stale
+        assert t.last_command_seq == seq and t.command_ticks > 0 and t.stale_commands == before, (seq, t)
+        assert bool(t.status & protocol.STATUS_ARMED) == bool(flags & protocol.ARM), (seq, t)
 
 
 def r_robot_to_host_types_are_ignored(robot):
@@ -702,7 +729,8 @@ def r_reset_starts_afresh(robot):
 
 
 RULES = [r_frames_before_hello_none, r_hello_info, r_hello_of_any_length_is_answered, r_hello_hash_not_checked,
-         r_last_command_seq_zero_before_any_command, r_command_ticks, r_streaming_every_n_ticks_with_the_ticks_time,
+         r_last_command_seq_zero_before_any_command, r_command_ticks, r_first_command_of_a_session_any_seq,
+         r_set_gains_takes_minus_zero, r_streaming_every_n_ticks_with_the_ticks_time,
          r_own_sequence_numbers, r_ping_pong, r_drop_crc, r_drop_cobs, r_drop_short, r_drop_length,
          r_drop_oversize, r_drop_version, r_drop_unknown_type, r_empty_frame_ignored, r_sequence_window,
          r_hello_resets_the_window, r_watchdog, r_watchdog_only_while_armed, r_stale_does_not_feed_the_watchdog,
@@ -742,7 +770,7 @@ def test_every_rule_quotes_the_document():
 
 
 def test_the_emulators_info_is_the_documents_example_byte_for_byte():
-    """docs/protocol.md's INFO example is what the emulator (firmware 0.5.0, the model's
+    """docs/protocol.md's INFO example is what the emulator (firmware 0.7.0, the model's
     defaults) sends, wheel limit and supply included."""
     from helpers import doc_examples
 
@@ -825,14 +853,15 @@ def test_the_host_ignores_frames_before_info_and_a_passive_host_sends_no_command
     """“the host ignores every frame that arrives before an INFO” and “twin hil --passive
     sends HELLO, SET_GAINS only if given --gains, and the PINGs of step 4; never a
     COMMAND”: the real host (hil.host.Host, as `twin hil --passive` runs it) against a
-    robot whose first answer to HELLO is 410 stale frames of the run before."""
+    robot whose first answer to HELLO is 410 stale frames of the run before. And “a host
+    reports its own session's as what they rose by over its frames”."""
     from hil.host import Host, HostOptions
     from twin.core.scenario import load_scenario
 
     robot = _BackloggedRobot()
     try:
         host = Host(load_scenario("line"), HostOptions(port=robot.path, duration_s=1.0, passive=True))
-        host.run()
+        link = host.run().metrics["link"]
     finally:
         robot.close()
     core = host.core
@@ -841,7 +870,9 @@ def test_the_host_ignores_frames_before_info_and_a_passive_host_sends_no_command
     sent = [type(f.message) for f in robot.got]
     assert sent == [protocol.Hello] + [protocol.Ping] * 5, sent  # no COMMAND, and no HELLO for others' stale COMMANDs
     # the INFO that answered its own HELLO, not the earlier session's still in the relay
-    assert core.record.gains["kp"] == 0.0127 and host.stale_infos == 1
+    assert core.record.gains["kp"] == 0.0127 and host.stale_infos == 1 and link["stale_infos"] == 1
+    # “HELLO resets none of them”: the run reports what they rose by in it, and the totals
+    assert 0 < link["robot"]["stale_commands"] < link["robot_since_boot"]["stale_commands"], link
 
 
 def test_the_conformance_list_names_tests_that_exist():
