@@ -83,6 +83,7 @@ class RabHost:
         self.client: RabClient | None = None
         self.session: SessionWriter | None = None
         self.late = 0
+        self.skipped_periods = 0  # periods a late host let go rather than bunch up
         self._raised: BaseException | None = None  # what ended the run, for the session's END
         self._perf0 = time.perf_counter()
         self._wall0 = time.time()
@@ -147,7 +148,9 @@ class RabHost:
                 time.sleep(wait)
             elif -wait > period:
                 self.late += 1
-                k = int((time.perf_counter() - start) / period)  # skip the periods lost, do not bunch up
+                now_k = int((time.perf_counter() - start) / period)  # skip the periods lost, do not bunch up
+                self.skipped_periods += max(0, now_k - k)
+                k = now_k
 
     def _shutdown(self) -> None:
         if self.client is not None:
@@ -162,7 +165,7 @@ class RabHost:
         n = self.core.rows
         span = self.core.log["t"][n - 1] - self.core.log["t"][0] if n > 1 else 0.0
         return {"port": self.opt.port, "dialect": DIALECT, "baud": self.client.port.baudrate,
-                "transactions": len(lat), "late_periods": self.late,
+                "transactions": len(lat), "late_periods": self.late, "skipped_periods": self.skipped_periods,
                 "reply_ms_median": statistics.median(lat) if lat else None,
                 "reply_ms_p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
                 "control_rate_hz": (n - 1) / span if span > 0 else None,

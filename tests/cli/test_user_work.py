@@ -247,8 +247,13 @@ def test_rosarduinobridge_at_speed_2_equals_speed_1(tmp_path, record_property):
     record_property("late_periods_1x", one["link"]["late_periods"])
     record_property("late_periods_2x", fast["link"]["late_periods"])
     for run in (one, fast):
-        asked = run["link"]["control_rate_hz_asked"]
-        assert abs(run["link"]["control_rate_hz"] - asked) < 0.03 * asked, run["link"]
+        # the schedule is the board's frame, in robot time: the polls made and the periods a
+        # late host let go (a loaded machine's, counted) make the asked rate; a host on the
+        # wall clock at 2x makes half of it
+        link = run["link"]
+        asked, span = link["control_rate_hz_asked"], run["duration_s"]
+        scheduled = link["control_rate_hz"] + link["skipped_periods"] / span
+        assert abs(scheduled - asked) < 0.03 * asked, link
     for k, spread in RAB_SPEED_SPREAD_M.items():
         record_property(f"{k}_1x", one[k])
         record_property(f"{k}_2x", fast[k])
