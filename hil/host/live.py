@@ -53,6 +53,7 @@ class _Watch:
     period_s: float
     arm_pending: bool
     last_arm_sent: float = -1.0
+    last_command_sent: float = -1.0
     last_rx: float | None = None
     late: bool = False
     stale_prev: int | None = None
@@ -343,15 +344,19 @@ class Host:
                 if w.arm_pending and isinstance(m, protocol.Telemetry) and time.perf_counter() - w.last_arm_sent > 0.05:
                     self._send_arm(w)  # the first one may have been lost
                 continue
-            if not opt.passive and not self.link.newer_waiting(protocol.Telemetry):
+            if not opt.passive and (time.perf_counter() - w.last_command_sent >= w.period_s
+                                    or not self.link.newer_waiting(protocol.Telemetry)):
                 # a host behind answers only the newest TELEMETRY: the robot would apply the
                 # older answers and their successor within one period, each for a tick or
-                # none, where the shadow cannot tell which (docs/protocol.md, rule 6)
+                # none, where the shadow cannot tell which (docs/protocol.md, rule 6); but
+                # never lets a period go by without a COMMAND, which would starve the
+                # robot's watchdog while the host catches up
                 flags = protocol.ENABLE | (protocol.ARM if w.arm_pending else 0)
                 try:
                     self.link.send(protocol.Command(out[0], out[1], flags))
                 except LinkError:
                     continue  # the next recv reports the port's fate
+                w.last_command_sent = time.perf_counter()
                 self.latency_s.append(time.perf_counter() - t_rx)
             core.publish(self.sinks)
 
